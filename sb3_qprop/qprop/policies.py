@@ -1,0 +1,152 @@
+"""Policies for Q-Prop: SB3's Gaussian actor-critic plus an off-policy Q critic Q_w(s, a) and its target."""
+
+import copy
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.preprocessing import get_action_dim, preprocess_obs
+from stable_baselines3.common.type_aliases import Schedule
+from torch import nn
+
+
+class QNetwork(nn.Module):
+    """
+    DDPG-style action-value network Q_w(s, a) (paper Appendix D).
+
+    The observation goes through ``net_arch[:action_layer]``; the action is concatenated to that hidden
+    representation and the result goes through ``net_arch[action_layer:]`` and a linear output.
+    The paper uses ``net_arch=[100, 100]``, ReLU, ``action_layer=1`` (action joined after the first hidden layer);
+    ``action_layer=0`` joins it at the input, as SB3's ``ContinuousCritic`` does.
+
+    :param observation_space: Observation space (Box)
+    :param action_space: Action space (Box)
+    :param net_arch: Hidden layer sizes
+    :param activation_fn: Activation function after every hidden layer
+    :param action_layer: Index of the hidden layer whose input receives the action
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        action_space: spaces.Box,
+        net_arch: list[int],
+        activation_fn: type[nn.Module] = nn.ReLU,
+        action_layer: int = 1,
+    ):
+        super().__init__()
+        if not 0 <= action_layer <= len(net_arch):
+            raise ValueError(f"qf_action_layer must be in [0, {len(net_arch)}] for qf_net_arch={net_arch}, got {action_layer}")
+        self.observation_space = observation_space
+        obs_dim = int(th.tensor(observation_space.shape).prod().item())
+        action_dim = get_action_dim(action_space)
+
+        obs_layers: list[nn.Module] = []
+        last_dim = obs_dim
+        for size in net_arch[:action_layer]:
+            obs_layers += [nn.Linear(last_dim, size), activation_fn()]
+            last_dim = size
+        joint_layers: list[nn.Module] = []
+        last_dim += action_dim
+        for size in net_arch[action_layer:]:
+            joint_layers += [nn.Linear(last_dim, size), activation_fn()]
+            last_dim = size
+        joint_layers.append(nn.Linear(last_dim, 1))
+        self.obs_net = nn.Sequential(*obs_layers)
+        self.joint_net = nn.Sequential(*joint_layers)
+
+    def forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """:return: Q_w(s, a), shape (batch,)"""
+        features = preprocess_obs(obs, self.observation_space).flatten(start_dim=1)
+        hidden = self.obs_net(features)
+        return self.joint_net(th.cat([hidden, actions], dim=1)).squeeze(-1)
+
+
+class QPropPolicy(ActorCriticPolicy):
+    """
+    Actor-critic policy for Q-Prop: a diagonal Gaussian actor N(mu_theta(s), diag sigma^2) with a
+    state-independent sigma, a value function V_phi(s) for GAE, and the off-policy critic Q_w(s, a)
+    (``qf``) with its Polyak-averaged target (``qf_target``).
+
+    ``self.optimizer`` optimises the value function only: the actor is updated by Q-Prop's own step
+    (trust region or Adam) and the critic by its own optimizer, owned by the algorithm.
+
+    Defaults follow the paper (Appendix D): policy mean 100-50-25 with tanh, critic 100-100 with ReLU
+    and the action joined after the first hidden layer. SB3's ``MlpExtractor`` uses one activation for
+    all layers, so the third policy layer also has a tanh (the paper leaves it linear).
+
+    :param qf_net_arch: Hidden layer sizes of the critic Q_w
+    :param qf_activation_fn: Activation of the critic's hidden layers
+    :param qf_action_layer: Hidden layer of the critic whose input receives the action (0 = the input)
+    The remaining parameters are those of ``stable_baselines3.common.policies.ActorCriticPolicy``.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.Tanh,
+        *args: Any,
+        qf_net_arch: list[int] | None = None,
+        qf_activation_fn: type[nn.Module] = nn.ReLU,
+        qf_action_layer: int = 1,
+        **kwargs: Any,
+    ):
+        if net_arch is None:
+            net_arch = dict(pi=[100, 50, 25], vf=[100, 100])
+        self.qf_net_arch = [100, 100] if qf_net_arch is None else list(qf_net_arch)
+        self.qf_activation_fn = qf_activation_fn
+        self.qf_action_layer = qf_action_layer
+        super().__init__(observation_space, action_space, lr_schedule, net_arch, activation_fn, *args, **kwargs)
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        assert isinstance(self.observation_space, spaces.Box) and isinstance(self.action_space, spaces.Box)
+        self.qf = QNetwork(
+            self.observation_space, self.action_space, self.qf_net_arch, self.qf_activation_fn, self.qf_action_layer
+        )
+        self.qf_target = copy.deepcopy(self.qf)
+        self.qf_target.requires_grad_(False)
+        # Rebuild the SB3 optimizer over the value function only (it must not touch the actor or Q_w).
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+            self.value_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
+
+    def _is_actor_parameter(self, name: str) -> bool:
+        prefixes = ["mlp_extractor.policy_net.", "action_net.", "log_std", "pi_features_extractor."]
+        if self.share_features_extractor:
+            prefixes.append("features_extractor.")
+        return any(name.startswith(prefix) for prefix in prefixes)
+
+    def actor_named_parameters(self) -> list[tuple[str, nn.Parameter]]:
+        """:return: (name, parameter) of the actor: mean network and log_std (the parameters Q-Prop's step changes)"""
+        return [(name, param) for name, param in self.named_parameters() if self._is_actor_parameter(name)]
+
+    def value_parameters(self) -> list[nn.Parameter]:
+        """:return: Parameters of the value function V_phi"""
+        prefixes = ("mlp_extractor.value_net.", "value_net.", "vf_features_extractor.")
+        return [param for name, param in self.named_parameters() if name.startswith(prefixes)]
+
+    def mean_actions(self, obs: th.Tensor) -> th.Tensor:
+        """:return: mu_theta(s), the mean of the Gaussian policy (before any clipping)"""
+        features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
+        return self.action_net(self.mlp_extractor.forward_actor(features))
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            qf_net_arch=self.qf_net_arch,
+            qf_activation_fn=self.qf_activation_fn,
+            qf_action_layer=self.qf_action_layer,
+        )
+        return data
+
+    def set_training_mode(self, mode: bool) -> None:
+        super().set_training_mode(mode)
+        self.qf_target.train(False)
+
+
+MlpPolicy = QPropPolicy

@@ -1,0 +1,734 @@
+import copy
+import io
+import pathlib
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from sb3_contrib.common.utils import conjugate_gradient_solver, flat_grad
+from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.distributions import Distribution, kl_divergence
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import explained_variance, obs_as_tensor
+from stable_baselines3.common.vec_env import VecEnv
+from torch import nn
+from torch.nn import functional as F
+
+from sb3_qprop.common.control_variate import (
+    ETA_MODES,
+    control_variate_stats,
+    control_variate_weights,
+    learning_signal,
+    taylor_advantage,
+)
+from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
+
+SelfQProp = TypeVar("SelfQProp", bound="QProp")
+
+POLICY_UPDATES = ("trpo", "adam")
+ANALYTIC_SCALINGS = ("consistent", "original")
+
+
+class QProp(OnPolicyAlgorithm):
+    """
+    Q-Prop: sample-efficient policy gradient with an off-policy critic (Gu et al., ICLR 2017).
+
+    Paper: https://arxiv.org/abs/1611.02247
+
+    A GAE policy gradient whose variance is reduced by the first-order Taylor expansion of a DDPG-style
+    critic Q_w as control variate (Eq. 9):
+
+        grad J = E[grad log pi(a|s) (A_hat - eta A_bar)] + E[eta grad_a Q_w(s, a)|_{a=mu(s)} grad mu(s)]
+        A_bar  = grad_a Q_w(s, a)|_{a=mu(s)} . (a - mu(s))
+
+    One iteration (Algorithm 1): collect ``n_steps * n_envs`` on-policy steps, add them to the replay buffer,
+    take ``round(qf_updates_ratio * n_steps * n_envs)`` critic steps (Eq. 13), compute A_bar and eta with that
+    same critic, take a trust-region or Adam step on the surrogate, then fit V_phi.
+
+    The GAE advantages use the value function from before this iteration's fit, as SB3's TRPO and PPO do
+    (fitting V_phi on the batch first would make the baseline depend on the batch's actions).
+
+    Defaults follow the paper (Appendix D) and, where it is silent, the rllab code it ran
+    (``ConjugateGradientOptimizer``: 10 CG iterations, damping 1e-5, backtracking 0.8 for 15 steps).
+
+    :param policy: The policy model to use (``MlpPolicy``)
+    :param env: The environment to learn from (if registered in Gym, can be str). Box action spaces only.
+    :param learning_rate: Learning rate of the value function V_phi (Adam); can be a schedule
+    :param n_steps: Steps per environment per iteration (batch size = ``n_steps * n_envs``; paper: 1000, 5000, 25000)
+    :param batch_size: Minibatch size of the value function fit
+    :param n_value_updates: Epochs of value function fitting per iteration (``n_critic_updates`` in sb3-contrib TRPO)
+    :param gamma: Discount factor
+    :param gae_lambda: GAE lambda (paper: 0.97)
+    :param eta_mode: Control variate variant: ``"conservative"`` (eta = 1[A_hat A_bar > 0], the paper's
+        recommended variant), ``"aggressive"`` (eta = sign(A_hat A_bar)), ``"standard"`` (eta = 1, unbiased for
+        any critic) or ``"none"`` (no control variate: TRPO-GAE / VPG-GAE through the same code, for ablations).
+        The adaptive variants choose eta from a single-sample covariance that depends on the action, so they are
+        not exactly unbiased.
+    :param policy_update: ``"trpo"`` (natural gradient by conjugate gradient, step to the KL bound, backtracking line
+        search on the full surrogate) or ``"adam"`` (``policy_gradient_steps`` Adam steps on the same surrogate)
+    :param target_kl: KL bound of the trust region (paper: 0.01); for ``"adam"``, further steps stop once it is exceeded
+    :param cg_max_steps: Conjugate gradient iterations
+    :param cg_damping: Damping added to the Fisher-vector product
+    :param line_search_shrinking_factor: Step reduction per line-search iteration
+    :param line_search_max_iter: Maximum line-search iterations
+    :param policy_learning_rate: Adam learning rate of the actor for ``policy_update="adam"`` (paper: 1e-3, 1e-4)
+    :param policy_gradient_steps: Adam steps on the surrogate per iteration for ``policy_update="adam"``
+    :param normalize_advantage: Standardise the learning signal l = A_hat - eta A_bar
+    :param analytic_scaling: With ``normalize_advantage``: ``"consistent"`` divides the analytic term by the same
+        std as l, so the estimator stays a positive multiple of Eq. 9 (unbiased); ``"original"`` leaves it
+        undivided, as the authors' code did. That over-weights the DDPG-like term (a biased interpolation
+        towards DDPG; Tucker et al., 2018). Has no effect without ``normalize_advantage``.
+    :param qf_learning_rate: Adam learning rate of the critic Q_w (paper: 1e-3 or 1e-4)
+    :param qf_batch_size: Minibatch size of the critic (paper: 64)
+    :param qf_updates_ratio: Critic gradient steps per collected env step (paper: 0.1, 0.5, 1.0)
+    :param buffer_size: Replay buffer size (paper: 1e6)
+    :param learning_starts: Transitions in the replay buffer before the critic is trained; until then the
+        control variate is off (rllab's ``min_pool_size``)
+    :param tau: Polyak coefficient of the critic target, target <- (1 - tau) target + tau Q_w (paper: 0.001,
+        written there as 0.999 for the kept fraction)
+    :param replay_buffer_class: Replay buffer class (``ReplayBuffer`` or a subclass)
+    :param replay_buffer_kwargs: Keyword arguments for the replay buffer
+    :param rollout_buffer_class: Rollout buffer class to use. If ``None``, it will be automatically selected.
+    :param rollout_buffer_kwargs: Keyword arguments to pass to the rollout buffer on creation
+    :param stats_window_size: Window size for the rollout logging
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: Arguments of the policy, e.g. ``net_arch``, ``qf_net_arch``, ``qf_action_layer``
+    :param verbose: the verbosity level: 0 no output, 1 info, 2 debug
+    :param seed: Seed for the pseudo random generators
+    :param device: Device (cpu, cuda, ...) on which the code should be run.
+    :param _init_setup_model: Whether or not to build the network at the creation of the instance
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    policy: QPropPolicy
+    replay_buffer: ReplayBuffer | None
+
+    def __init__(
+        self,
+        policy: str | type[QPropPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 1e-3,
+        n_steps: int = 5000,
+        batch_size: int = 128,
+        n_value_updates: int = 10,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.97,
+        eta_mode: str = "conservative",
+        policy_update: str = "trpo",
+        target_kl: float = 0.01,
+        cg_max_steps: int = 10,
+        cg_damping: float = 1e-5,
+        line_search_shrinking_factor: float = 0.8,
+        line_search_max_iter: int = 15,
+        policy_learning_rate: float = 1e-3,
+        policy_gradient_steps: int = 1,
+        normalize_advantage: bool = True,
+        analytic_scaling: str = "consistent",
+        qf_learning_rate: float = 1e-3,
+        qf_batch_size: int = 64,
+        qf_updates_ratio: float = 1.0,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 10_000,
+        tau: float = 0.001,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        rollout_buffer_class: type[RolloutBuffer] | None = None,
+        rollout_buffer_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
+        _check_hyperparameters(
+            n_steps=n_steps,
+            batch_size=batch_size,
+            n_value_updates=n_value_updates,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            eta_mode=eta_mode,
+            policy_update=policy_update,
+            target_kl=target_kl,
+            cg_max_steps=cg_max_steps,
+            cg_damping=cg_damping,
+            line_search_shrinking_factor=line_search_shrinking_factor,
+            line_search_max_iter=line_search_max_iter,
+            policy_learning_rate=policy_learning_rate,
+            policy_gradient_steps=policy_gradient_steps,
+            analytic_scaling=analytic_scaling,
+            qf_learning_rate=qf_learning_rate,
+            qf_batch_size=qf_batch_size,
+            qf_updates_ratio=qf_updates_ratio,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            tau=tau,
+        )
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            ent_coef=0.0,
+            vf_coef=0.0,  # the value function is fitted separately
+            max_grad_norm=0.0,
+            use_sde=False,
+            sde_sample_freq=-1,
+            rollout_buffer_class=rollout_buffer_class,
+            rollout_buffer_kwargs=rollout_buffer_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            _init_setup_model=False,
+            supported_action_spaces=(spaces.Box,),
+        )
+        if not isinstance(self.observation_space, spaces.Box):
+            raise ValueError(f"QProp needs a Box observation space, got {self.observation_space}")
+
+        self.batch_size = batch_size
+        self.n_value_updates = n_value_updates
+        self.eta_mode = eta_mode
+        self.policy_update = policy_update
+        self.target_kl = target_kl
+        self.cg_max_steps = cg_max_steps
+        self.cg_damping = cg_damping
+        self.line_search_shrinking_factor = line_search_shrinking_factor
+        self.line_search_max_iter = line_search_max_iter
+        self.policy_learning_rate = policy_learning_rate
+        self.policy_gradient_steps = policy_gradient_steps
+        self.normalize_advantage = normalize_advantage
+        self.analytic_scaling = analytic_scaling
+        self.qf_learning_rate = qf_learning_rate
+        self.qf_batch_size = qf_batch_size
+        self.qf_updates_ratio = qf_updates_ratio
+        self.buffer_size = buffer_size
+        self.learning_starts = learning_starts
+        self.tau = tau
+        self.replay_buffer_class = replay_buffer_class
+        self.replay_buffer_kwargs = replay_buffer_kwargs or {}
+        self.replay_buffer = None
+        self._n_qf_updates = 0
+
+        if self.env is not None and normalize_advantage and self.n_steps * self.env.num_envs < 2:
+            raise ValueError(
+                "normalize_advantage needs n_steps * n_envs > 1 to compute a standard deviation, "
+                f"got n_steps={self.n_steps} and n_envs={self.env.num_envs}"
+            )
+
+        if _init_setup_model:
+            self._setup_model()
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        # Fused Adam: one kernel per step instead of a Python loop over parameters (much faster for small nets).
+        self.qf_optimizer = th.optim.Adam(self.policy.qf.parameters(), lr=self.qf_learning_rate, **_fused_if_supported())
+        actor_params = [param for _, param in self.policy.actor_named_parameters()]
+        self.actor_optimizer = th.optim.Adam(actor_params, lr=self.policy_learning_rate, **_fused_if_supported())
+        # The replay buffer is allocated when learning starts (``_setup_learn``), so that loading a
+        # model to evaluate it does not allocate ``buffer_size`` transitions.
+
+    def _make_replay_buffer(self) -> None:
+        replay_buffer_class = self.replay_buffer_class or ReplayBuffer
+        replay_buffer_kwargs = {"handle_timeout_termination": True, **self.replay_buffer_kwargs}
+        self.replay_buffer = replay_buffer_class(
+            self.buffer_size,
+            self.observation_space,  # type: ignore[arg-type]
+            self.action_space,
+            device=self.device,
+            n_envs=self.n_envs,
+            **replay_buffer_kwargs,
+        )
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        if self.replay_buffer is None:
+            self._make_replay_buffer()
+        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+
+    # Replay buffer persistence is the same as SB3's off-policy algorithms'.
+    save_replay_buffer = OffPolicyAlgorithm.save_replay_buffer
+    load_replay_buffer = OffPolicyAlgorithm.load_replay_buffer
+
+    def collect_rollouts(
+        self,
+        env: VecEnv,
+        callback: BaseCallback,
+        rollout_buffer: RolloutBuffer,
+        n_rollout_steps: int,
+        store_transitions: bool = True,
+    ) -> bool:
+        """
+        SB3's ``collect_rollouts``, which also stores every transition in the replay buffer.
+
+        The replay buffer receives what the critic's TD target needs (DESIGN notes 4-6): the unclipped sampled
+        action (as in the rollout buffer, so that E[a - mu(s)] = 0), the raw reward (before SB3 adds
+        gamma * V(terminal_obs) on truncation, and before VecNormalize), the original observations, the true
+        next observation on episode end, and a done flag that is false on time-limit truncation.
+
+        :param store_transitions: add the transitions to the replay buffer (False for ``estimate_policy_gradient``)
+        """
+        assert self._last_obs is not None, "No previous observation was provided"
+        self.policy.set_training_mode(False)
+
+        n_steps = 0
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+
+        while n_steps < n_rollout_steps:
+            with th.no_grad():
+                obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
+                actions, values, log_probs = self.policy(obs_tensor)
+            actions = actions.cpu().numpy()
+            # Clip only what the env sees: the buffers keep the sampled action.
+            clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)  # type: ignore[union-attr]
+
+            new_obs, rewards, dones, infos = env.step(clipped_actions)
+            _check_finite(new_obs, "observations", self.num_timesteps)
+            _check_finite(rewards, "rewards", self.num_timesteps)
+
+            self.num_timesteps += env.num_envs
+
+            callback.update_locals(locals())
+            if not callback.on_step():
+                return False
+
+            self._update_info_buffer(infos, dones)
+            n_steps += 1
+            raw_rewards = rewards.copy()
+
+            # Handle timeout by bootstrapping with value function (SB3 GH#633); on-policy buffer only.
+            for idx, done in enumerate(dones):
+                if (
+                    done
+                    and infos[idx].get("terminal_observation") is not None
+                    and infos[idx].get("TimeLimit.truncated", False)
+                ):
+                    terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
+                    with th.no_grad():
+                        terminal_value = self.policy.predict_values(terminal_obs)[0]  # type: ignore[arg-type]
+                    rewards[idx] += self.gamma * terminal_value
+
+            rollout_buffer.add(
+                self._last_obs,  # type: ignore[arg-type]
+                actions,
+                rewards,
+                self._last_episode_starts,  # type: ignore[arg-type]
+                values,
+                log_probs,
+            )
+            if store_transitions:
+                assert self.replay_buffer is not None
+                # Stores original obs/reward (VecNormalize), terminal observations and timeouts; updates _last_obs.
+                OffPolicyAlgorithm._store_transition(
+                    self,  # type: ignore[arg-type]
+                    self.replay_buffer,
+                    actions,
+                    new_obs,  # type: ignore[arg-type]
+                    raw_rewards,
+                    dones,
+                    infos,
+                )
+            else:
+                self._last_obs = new_obs  # type: ignore[assignment]
+                if self._vec_normalize_env is not None:
+                    self._last_original_obs = self._vec_normalize_env.get_original_obs()
+            self._last_episode_starts = dones
+
+        with th.no_grad():
+            values = self.policy.predict_values(obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+
+        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
+
+    # ------------------------------------------------------------------ critic Q_w (Eq. 13)
+
+    def _train_critic(self, gradient_steps: int) -> tuple[float, float]:
+        """
+        DDPG-style critic training (Eq. 13): y = r + gamma (1 - done) Q_target(s', mu_theta(s')), MSE, Adam,
+        Polyak update of the target after every step.
+
+        The policy does not change during critic training, so all minibatches of a chunk are drawn in one
+        ``ReplayBuffer.sample`` call (i.i.d. with replacement, as separate calls would be) and the target
+        actions mu_theta(s') are computed in one forward pass.
+
+        :return: mean critic loss and mean Q over the steps
+        """
+        assert self.replay_buffer is not None
+        qf, qf_target = self.policy.qf, self.policy.qf_target
+        qf_params = list(qf.parameters())
+        qf_target_params = list(qf_target.parameters())
+        losses, q_means = [], []
+        # Bound the memory of one chunk to about 64k transitions.
+        chunk_steps = max(1, 65_536 // self.qf_batch_size)
+        remaining = gradient_steps
+        while remaining > 0:
+            steps = min(remaining, chunk_steps)
+            remaining -= steps
+            data = self.replay_buffer.sample(steps * self.qf_batch_size, env=self._vec_normalize_env)
+            with th.no_grad():
+                next_mean_actions = self.policy.mean_actions(data.next_observations)
+            rewards, dones = data.rewards.flatten(), data.dones.flatten()
+            for step in range(steps):
+                batch = slice(step * self.qf_batch_size, (step + 1) * self.qf_batch_size)
+                loss, q_values = critic_update(
+                    qf,
+                    qf_target,
+                    self.qf_optimizer,
+                    data.observations[batch],
+                    data.actions[batch],
+                    rewards[batch],
+                    data.next_observations[batch],
+                    next_mean_actions[batch],
+                    dones[batch],
+                    self.gamma,
+                )
+                # Polyak update in place, one fused call: target <- target + tau (online - target)
+                th._foreach_lerp_(qf_target_params, qf_params, self.tau)
+                losses.append(loss)
+                q_means.append(q_values.mean())
+        self._n_qf_updates += gradient_steps
+        mean_loss = th.stack(losses).mean().item()
+        if not np.isfinite(mean_loss):
+            raise ValueError(
+                "The critic loss is not finite: Q_w diverged. Lower qf_learning_rate, or normalise the rewards "
+                "(VecNormalize)."
+            )
+        return mean_loss, th.stack(q_means).mean().item()
+
+    # ------------------------------------------------------------------ policy step (Eq. 9)
+
+    def _policy_batch(self, observations: th.Tensor, actions: th.Tensor, advantages: th.Tensor, use_control_variate: bool):
+        """
+        A_bar (Eq. 8) from the current critic, eta (Section 3.2) and the learning signal l with the analytic scale c.
+
+        :return: (eta, learning signal, analytic scale, A_bar)
+        """
+        with th.no_grad():
+            mean_actions = self.policy.mean_actions(observations)
+        eta_mode = self.eta_mode if use_control_variate else "none"
+        if eta_mode == "none":
+            taylor_adv = th.zeros_like(advantages)
+        else:
+            mean_actions.requires_grad_(True)
+            action_gradient = th.autograd.grad(self.policy.qf(observations, mean_actions).sum(), mean_actions)[0]
+            taylor_adv = taylor_advantage(action_gradient, actions, mean_actions.detach())
+        eta = control_variate_weights(advantages, taylor_adv, eta_mode)
+        signal, scale = learning_signal(
+            advantages, taylor_adv, eta, self.normalize_advantage, consistent_scaling=self.analytic_scaling == "consistent"
+        )
+        return eta, signal, scale, taylor_adv
+
+    def _surrogate(
+        self,
+        observations: th.Tensor,
+        actions: th.Tensor,
+        old_log_prob: th.Tensor,
+        signal: th.Tensor,
+        eta: th.Tensor,
+        analytic_scale: float,
+    ) -> tuple[th.Tensor, Distribution]:
+        """
+        L(theta) = mean[ratio * l] + c * mean[eta * Q_w(s, mu_theta(s))], whose gradient at theta_old is Eq. 9
+        (times c where l was standardised).
+        """
+        distribution = self.policy.get_distribution(observations)
+        ratio = th.exp(distribution.log_prob(actions) - old_log_prob)
+        objective = (ratio * signal).mean()
+        if bool((eta != 0).any()):
+            mean_actions = distribution.distribution.mean  # type: ignore[attr-defined]
+            objective = objective + analytic_scale * (eta * self.policy.qf(observations, mean_actions)).mean()
+        return objective, distribution
+
+    def _trpo_step(self, actor_params: list[nn.Parameter], surrogate, old_distribution: Distribution) -> tuple[bool, float]:
+        """
+        Natural gradient step: CG on the Fisher (KL Hessian), step to the KL bound, backtracking line search on the
+        full surrogate (Q term included) under the KL bound.
+
+        :return: line-search success, KL of the accepted step
+        """
+        objective, distribution = surrogate()
+        kl_div = kl_divergence(distribution, old_distribution).mean()
+        policy_gradient = flat_grad(objective, actor_params, retain_graph=True)
+        _check_finite(policy_gradient.detach().cpu().numpy(), "policy gradient", self.num_timesteps)
+        grad_kl = flat_grad(kl_div, actor_params, create_graph=True)
+
+        def fisher_vector_product(vector: th.Tensor, retain_graph: bool = True) -> th.Tensor:
+            return flat_grad((grad_kl * vector).sum(), actor_params, retain_graph=retain_graph) + self.cg_damping * vector
+
+        search_direction = conjugate_gradient_solver(fisher_vector_product, policy_gradient, max_iter=self.cg_max_steps)
+        curvature = float(search_direction @ fisher_vector_product(search_direction, retain_graph=False))
+        if not (np.isfinite(curvature) and curvature > 0):
+            return False, 0.0
+        max_step = np.sqrt(2 * self.target_kl / curvature)
+        original_params = th.nn.utils.parameters_to_vector(actor_params).detach().clone()
+        old_objective = objective.item()
+        with th.no_grad():
+            step_fraction = 1.0
+            for _ in range(self.line_search_max_iter):
+                _set_flat_params(actor_params, original_params + step_fraction * max_step * search_direction)
+                new_objective, new_distribution = surrogate()
+                new_kl = kl_divergence(new_distribution, old_distribution).mean().item()
+                if new_kl <= self.target_kl and new_objective.item() > old_objective:
+                    return True, new_kl
+                step_fraction *= self.line_search_shrinking_factor
+            _set_flat_params(actor_params, original_params)
+        return False, 0.0
+
+    def _adam_step(self, actor_params: list[nn.Parameter], surrogate, old_distribution: Distribution) -> float:
+        """``policy_gradient_steps`` Adam steps on the surrogate, stopping early beyond ``target_kl``. :return: KL"""
+        kl_div = 0.0
+        for _ in range(self.policy_gradient_steps):
+            objective, _ = surrogate()
+            gradients = th.autograd.grad(-objective, actor_params)
+            _check_finite(th.cat([g.flatten() for g in gradients]).cpu().numpy(), "policy gradient", self.num_timesteps)
+            for param, gradient in zip(actor_params, gradients, strict=True):
+                param.grad = gradient
+            self.actor_optimizer.step()
+            with th.no_grad():
+                kl_div = kl_divergence(self.policy.get_distribution(surrogate.observations), old_distribution).mean().item()
+            if kl_div > self.target_kl:
+                break
+        return kl_div
+
+    def _use_control_variate(self) -> bool:
+        return self.eta_mode != "none" and self._n_qf_updates > 0
+
+    def train(self) -> None:
+        """One Q-Prop iteration on the collected batch: critic, control variate, policy step, value function."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        assert self.replay_buffer is not None
+
+        # 1. Critic first, so that A_bar and the analytic term come from the same Q_w (DESIGN note 1).
+        qf_steps = round(self.qf_updates_ratio * self.n_steps * self.n_envs)
+        if qf_steps > 0 and self.replay_buffer.size() * self.n_envs >= max(self.learning_starts, self.qf_batch_size):
+            qf_loss, q_mean = self._train_critic(qf_steps)
+            self.logger.record("train/qf_loss", qf_loss)
+            self.logger.record("train/q_mean", q_mean)
+
+        # 2. Policy step on the full batch.
+        rollout_data = next(self.rollout_buffer.get(batch_size=None))
+        observations, actions = rollout_data.observations, rollout_data.actions
+        advantages = rollout_data.advantages
+        eta, signal, scale, taylor_adv = self._policy_batch(observations, actions, advantages, self._use_control_variate())
+        surrogate = _Surrogate(self, observations, actions, rollout_data.old_log_prob, signal, eta, scale)
+        actor_params = [param for _, param in self.policy.actor_named_parameters()]
+        with th.no_grad():
+            old_distribution = copy.copy(self.policy.get_distribution(observations))
+        if self.policy_update == "trpo":
+            success, kl_div = self._trpo_step(actor_params, surrogate, old_distribution)
+            self.logger.record("train/is_line_search_success", float(success))
+        else:
+            kl_div = self._adam_step(actor_params, surrogate, old_distribution)
+
+        # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO).
+        value_losses = []
+        for _ in range(self.n_value_updates):
+            for batch in self.rollout_buffer.get(self.batch_size):
+                value_loss = F.mse_loss(batch.returns, self.policy.predict_values(batch.observations).flatten())
+                self.policy.optimizer.zero_grad()
+                value_loss.backward()
+                self.policy.optimizer.step()
+                value_losses.append(value_loss.item())
+
+        self._n_updates += 1
+        stats = control_variate_stats(advantages, taylor_adv, eta)
+        self.logger.record("train/eta_active_fraction", stats.active_fraction)
+        self.logger.record("train/corr_adv_taylor", stats.correlation)
+        self.logger.record("train/cv_variance_ratio", stats.variance_ratio)
+        self.logger.record("train/kl_divergence", kl_div)
+        self.logger.record("train/value_loss", float(np.mean(value_losses)) if value_losses else 0.0)
+        self.logger.record(
+            "train/explained_variance",
+            explained_variance(self.rollout_buffer.values.flatten(), self.rollout_buffer.returns.flatten()),
+        )
+        self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
+        self.logger.record("train/n_qf_updates", self._n_qf_updates, exclude="tensorboard")
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    def estimate_policy_gradient(self) -> dict[str, th.Tensor]:
+        """
+        Collect one fresh on-policy batch (``n_steps`` per env) with the current policy and return the Q-Prop
+        gradient estimate (ascent direction) of the surrogate at the current parameters, using the current
+        critic and value function (whatever their training), with this model's ``eta_mode``,
+        ``normalize_advantage`` and ``analytic_scaling``.
+
+        Nothing is trained and no parameter changes; the batch is not added to the replay buffer, callbacks
+        are not called, ``num_timesteps`` is restored and VecNormalize statistics are frozen meanwhile.
+        Only the environments advance.
+
+        :return: gradient per actor parameter, keyed by the names of ``model.policy.named_parameters()``
+        """
+        if self.env is None:
+            raise ValueError("estimate_policy_gradient needs an environment: pass env to the model or call set_env()")
+        if self._last_obs is None:
+            self._last_obs = self.env.reset()  # type: ignore[assignment]
+            self._last_episode_starts = np.ones((self.env.num_envs,), dtype=bool)
+            if self._vec_normalize_env is not None:
+                self._last_original_obs = self._vec_normalize_env.get_original_obs()
+        num_timesteps = self.num_timesteps
+        normalize_training = None
+        if self._vec_normalize_env is not None:
+            normalize_training, self._vec_normalize_env.training = self._vec_normalize_env.training, False
+        try:
+            callback = CallbackList([])
+            callback.init_callback(self)
+            self.collect_rollouts(self.env, callback, self.rollout_buffer, self.n_steps, store_transitions=False)
+        finally:
+            self.num_timesteps = num_timesteps
+            if self._vec_normalize_env is not None:
+                self._vec_normalize_env.training = normalize_training  # type: ignore[assignment]
+
+        rollout_data = next(self.rollout_buffer.get(batch_size=None))
+        eta, signal, scale, _ = self._policy_batch(
+            rollout_data.observations, rollout_data.actions, rollout_data.advantages, self.eta_mode != "none"
+        )
+        named_params = self.policy.actor_named_parameters()
+        objective, _ = self._surrogate(
+            rollout_data.observations, rollout_data.actions, rollout_data.old_log_prob, signal, eta, scale
+        )
+        gradients = th.autograd.grad(objective, [param for _, param in named_params])
+        return {name: gradient.detach() for (name, _), gradient in zip(named_params, gradients, strict=True)}
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "qf_optimizer", "actor_optimizer"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer", "qf_optimizer", "actor_optimizer"], []
+
+    def learn(
+        self: SelfQProp,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "QProp",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfQProp:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+
+class _Surrogate:
+    """The surrogate L(theta) on one fixed batch, as a callable for the policy step."""
+
+    def __init__(self, model: QProp, observations, actions, old_log_prob, signal, eta, analytic_scale: float):
+        self.model = model
+        self.observations = observations
+        self.args = (observations, actions, old_log_prob, signal, eta, analytic_scale)
+
+    def __call__(self) -> tuple[th.Tensor, Distribution]:
+        return self.model._surrogate(*self.args)
+
+
+def critic_update(
+    qf: nn.Module,
+    qf_target: nn.Module,
+    optimizer: th.optim.Optimizer,
+    observations: th.Tensor,
+    actions: th.Tensor,
+    rewards: th.Tensor,
+    next_observations: th.Tensor,
+    next_mean_actions: th.Tensor,
+    dones: th.Tensor,
+    gamma: float,
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    One gradient step of Eq. 13 on a minibatch: y = r + gamma (1 - done) Q_target(s', mu(s')), loss = MSE(Q_w(s, a), y).
+
+    :return: the loss and Q_w(s, a), detached
+    """
+    with th.no_grad():
+        target_q = rewards + gamma * (1.0 - dones) * qf_target(next_observations, next_mean_actions)
+    q_values = qf(observations, actions)
+    loss = F.mse_loss(q_values, target_q)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.detach(), q_values.detach()
+
+
+def _set_flat_params(params: list[nn.Parameter], flat: th.Tensor) -> None:
+    start = 0
+    for param in params:
+        param.data.copy_(flat[start : start + param.numel()].view_as(param))
+        start += param.numel()
+
+
+def _fused_if_supported() -> dict[str, bool]:
+    # Fused Adam exists on the CPU from torch 2.4 on.
+    return {"fused": True} if tuple(int(x) for x in th.__version__.split(".")[:2]) >= (2, 4) else {}
+
+
+def _check_finite(values: np.ndarray, what: str, num_timesteps: int) -> None:
+    if not np.all(np.isfinite(values)):
+        raise ValueError(
+            f"QProp: non-finite {what} (NaN or inf) at timestep {num_timesteps}. "
+            "The update was stopped before any parameter was changed by it; check the environment "
+            "(or wrap it in VecCheckNan to find the source)."
+        )
+
+
+def _check_hyperparameters(**hp: Any) -> None:
+    """Raise a ValueError naming the first bad hyperparameter."""
+    choices = {"eta_mode": ETA_MODES, "policy_update": POLICY_UPDATES, "analytic_scaling": ANALYTIC_SCALINGS}
+    for name, allowed in choices.items():
+        if hp[name] not in allowed:
+            raise ValueError(f"Unknown {name} {hp[name]!r}, expected one of {allowed}")
+    positive = [
+        "n_steps",
+        "batch_size",
+        "target_kl",
+        "cg_max_steps",
+        "line_search_max_iter",
+        "policy_learning_rate",
+        "policy_gradient_steps",
+        "qf_learning_rate",
+        "qf_batch_size",
+        "buffer_size",
+    ]
+    for name in positive:
+        if not hp[name] > 0:
+            raise ValueError(f"{name} must be positive, got {hp[name]}")
+    non_negative = ["n_value_updates", "cg_damping", "qf_updates_ratio", "learning_starts"]
+    for name in non_negative:
+        if not hp[name] >= 0:
+            raise ValueError(f"{name} must be non-negative, got {hp[name]}")
+    for name in ("gamma", "gae_lambda"):
+        if not 0 <= hp[name] <= 1:
+            raise ValueError(f"{name} must be in [0, 1], got {hp[name]}")
+    if not 0 < hp["tau"] <= 1:
+        raise ValueError(f"tau must be in (0, 1], got {hp['tau']}")
+    if not 0 < hp["line_search_shrinking_factor"] < 1:
+        raise ValueError(f"line_search_shrinking_factor must be in (0, 1), got {hp['line_search_shrinking_factor']}")
+    if hp["qf_batch_size"] > hp["buffer_size"]:
+        raise ValueError(f"qf_batch_size={hp['qf_batch_size']} is larger than buffer_size={hp['buffer_size']}")
+    if hp["learning_starts"] > hp["buffer_size"]:
+        raise ValueError(
+            f"learning_starts={hp['learning_starts']} exceeds buffer_size={hp['buffer_size']}: the critic would never train"
+        )
