@@ -1,6 +1,7 @@
 import copy
 import io
 import pathlib
+from collections import deque
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -469,7 +470,7 @@ class QProp(OnPolicyAlgorithm):
         kl_div = kl_divergence(distribution, old_distribution).mean()
         policy_gradient = flat_grad(objective, actor_params, retain_graph=True)
         _check_finite(policy_gradient.detach().cpu().numpy(), "policy gradient", self.num_timesteps)
-        grad_kl = flat_grad(kl_div, actor_params, create_graph=True)
+        grad_kl = flat_grad(kl_div, actor_params, create_graph=True, retain_graph=True)
 
         def fisher_vector_product(vector: th.Tensor, retain_graph: bool = True) -> th.Tensor:
             return flat_grad((grad_kl * vector).sum(), actor_params, retain_graph=retain_graph) + self.cg_damping * vector
@@ -580,6 +581,9 @@ class QProp(OnPolicyAlgorithm):
         """
         if self.env is None:
             raise ValueError("estimate_policy_gradient needs an environment: pass env to the model or call set_env()")
+        if self.ep_info_buffer is None or self.ep_success_buffer is None:
+            self.ep_info_buffer = deque(maxlen=self._stats_window_size)
+            self.ep_success_buffer = deque(maxlen=self._stats_window_size)
         if self._last_obs is None:
             self._last_obs = self.env.reset()  # type: ignore[assignment]
             self._last_episode_starts = np.ones((self.env.num_envs,), dtype=bool)
