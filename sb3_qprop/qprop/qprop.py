@@ -1,6 +1,4 @@
 import copy
-import io
-import pathlib
 from collections import deque
 from typing import Any, ClassVar, TypeVar
 
@@ -8,6 +6,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from sb3_contrib.common.utils import conjugate_gradient_solver, flat_grad
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.distributions import Distribution, kl_divergence
@@ -171,6 +170,9 @@ class QProp(OnPolicyAlgorithm):
             learning_starts=learning_starts,
             tau=tau,
         )
+        env = maybe_make_env(env, verbose)
+        if env is not None:
+            _check_spaces(env.observation_space, env.action_space)
         super().__init__(
             policy,
             env,
@@ -194,9 +196,6 @@ class QProp(OnPolicyAlgorithm):
             _init_setup_model=False,
             supported_action_spaces=(spaces.Box,),
         )
-        if not isinstance(self.observation_space, spaces.Box):
-            raise ValueError(f"QProp needs a Box observation space, got {self.observation_space}")
-
         self.batch_size = batch_size
         self.n_value_updates = n_value_updates
         self.eta_mode = eta_mode
@@ -410,8 +409,7 @@ class QProp(OnPolicyAlgorithm):
         mean_loss = th.stack(losses).mean().item()
         if not np.isfinite(mean_loss):
             raise ValueError(
-                "The critic loss is not finite: Q_w diverged. Lower qf_learning_rate, or normalise the rewards "
-                "(VecNormalize)."
+                "The critic loss is not finite: Q_w diverged. Lower qf_learning_rate, or normalise the rewards (VecNormalize)."
             )
         return mean_loss, th.stack(q_means).mean().item()
 
@@ -696,6 +694,16 @@ def _check_finite(values: np.ndarray, what: str, num_timesteps: int) -> None:
             "The update was stopped before any parameter was changed by it; check the environment "
             "(or wrap it in VecCheckNan to find the source)."
         )
+
+
+def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
+    if not isinstance(action_space, spaces.Box):
+        raise ValueError(
+            f"QProp supports continuous (Box) action spaces only, got {action_space}: the control variate needs "
+            "grad_a Q(s, a) and a Gaussian policy."
+        )
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(f"QProp supports Box observation spaces only, got {observation_space}")
 
 
 def _check_hyperparameters(**hp: Any) -> None:

@@ -1,0 +1,64 @@
+"""Errors a user can cause get a clear message, raised before any work is lost."""
+
+import gymnasium as gym
+import pytest
+import torch as th
+from gymnasium.wrappers import TimeLimit
+
+from sb3_qprop import QProp
+from tests.envs import NaNEnv
+
+
+def test_discrete_actions_refused():
+    with pytest.raises(ValueError, match="Box\\) action spaces only, got Discrete"):
+        QProp("MlpPolicy", "CartPole-v1")
+
+
+def test_dict_observations_refused():
+    class DictObsEnv(gym.Env):
+        observation_space = gym.spaces.Dict({"x": gym.spaces.Box(-1, 1, (2,))})
+        action_space = gym.spaces.Box(-1, 1, (1,))
+
+    with pytest.raises(ValueError, match="Box observation spaces only"):
+        QProp("MlpPolicy", DictObsEnv())
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(eta_mode="adaptive"), "eta_mode"),
+        (dict(policy_update="ppo"), "policy_update"),
+        (dict(analytic_scaling="half"), "analytic_scaling"),
+        (dict(qf_batch_size=2000, buffer_size=1000), "qf_batch_size"),
+        (dict(qf_updates_ratio=-0.5), "qf_updates_ratio"),
+        (dict(target_kl=0.0), "target_kl"),
+        (dict(target_kl=-0.01), "target_kl"),
+        (dict(qf_learning_rate=0.0), "qf_learning_rate"),
+        (dict(tau=0.0), "tau"),
+        (dict(tau=1.5), "tau"),
+        (dict(gamma=1.1), "gamma"),
+        (dict(gae_lambda=-0.1), "gae_lambda"),
+        (dict(n_steps=0), "n_steps"),
+        (dict(learning_starts=-1), "learning_starts"),
+        (dict(learning_starts=2000, buffer_size=1000), "learning_starts"),
+        (dict(line_search_shrinking_factor=1.0), "line_search_shrinking_factor"),
+        (dict(cg_max_steps=0), "cg_max_steps"),
+        (dict(cg_damping=-1.0), "cg_damping"),
+        (dict(n_steps=1), "n_steps \\* n_envs"),
+        (dict(policy_kwargs=dict(qf_net_arch=[64], qf_action_layer=3)), "qf_action_layer"),
+    ],
+)
+def test_bad_hyperparameters(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        QProp("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+@pytest.mark.parametrize("where", ["obs", "reward"])
+def test_non_finite_env_output_stops_before_update(where):
+    model = QProp("MlpPolicy", TimeLimit(NaNEnv(nan_at=40, where=where), 50), n_steps=32, learning_starts=32, seed=0)
+    model.learn(32)
+    params = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    with pytest.raises(ValueError, match="non-finite" + (" observations" if where == "obs" else " rewards")):
+        model.learn(32, reset_num_timesteps=False)
+    # no parameter was touched by the failed iteration
+    assert all(th.equal(v, params[k]) for k, v in model.policy.state_dict().items())

@@ -1,0 +1,90 @@
+"""Every variant and update runs, logs what it should, and works with several envs and VecNormalize."""
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.vec_env import SubprocVecEnv, VecNormalize
+
+from sb3_qprop import QProp
+
+SMALL = dict(n_steps=64, batch_size=32, learning_starts=64, buffer_size=10_000, qf_updates_ratio=0.5)
+LOGGED = [
+    "train/qf_loss",
+    "train/q_mean",
+    "train/eta_active_fraction",
+    "train/corr_adv_taylor",
+    "train/cv_variance_ratio",
+    "train/kl_divergence",
+    "train/std",
+    "train/value_loss",
+]
+
+
+@pytest.mark.parametrize("eta_mode", ["standard", "conservative", "aggressive", "none"])
+@pytest.mark.parametrize("policy_update", ["trpo", "adam"])
+def test_variants_run_and_log(tmp_path, eta_mode, policy_update):
+    model = QProp("MlpPolicy", "Pendulum-v1", eta_mode=eta_mode, policy_update=policy_update, seed=0, **SMALL)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    before = th.nn.utils.parameters_to_vector([p for _, p in model.policy.actor_named_parameters()]).clone()
+    model.learn(256)
+    after = th.nn.utils.parameters_to_vector([p for _, p in model.policy.actor_named_parameters()])
+    assert not th.equal(before, after)  # the policy moved
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in LOGGED + (["train/is_line_search_success"] if policy_update == "trpo" else []):
+        assert key in header, key
+    assert model._n_qf_updates == 4 * 32  # every iteration trains the critic: round(0.5 * 64) steps
+    rows = [line.split(",") for line in (tmp_path / "progress.csv").read_text().splitlines()[1:]]
+    fraction = float(rows[-1][header.index("train/eta_active_fraction")])
+    expected = {"standard": (1.0, 1.0), "aggressive": (1.0, 1.0), "none": (0.0, 0.0), "conservative": (0.05, 0.95)}
+    assert expected[eta_mode][0] <= fraction <= expected[eta_mode][1]
+    grads = model.estimate_policy_gradient()
+    assert all(np.isfinite(g.numpy()).all() for g in grads.values())
+
+
+def test_no_control_variate_before_learning_starts(tmp_path):
+    model = QProp("MlpPolicy", "Pendulum-v1", eta_mode="standard", seed=0, **{**SMALL, "learning_starts": 10_000})
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(128)
+    assert model._n_qf_updates == 0
+    fractions = [line.split(",") for line in (tmp_path / "progress.csv").read_text().splitlines()]
+    column = fractions[0].index("train/eta_active_fraction")
+    assert all(float(row[column]) == 0.0 for row in fractions[1:] if row[column])
+
+
+def test_multi_env_and_vecnormalize():
+    env = VecNormalize(make_vec_env("Pendulum-v1", n_envs=3, seed=0))
+    model = QProp("MlpPolicy", env, seed=0, **SMALL)
+    model.learn(3 * 64 * 3)
+    # 3 iterations of 64 steps in each of 3 envs: 64 * 3 rows of 3 transitions
+    assert model.replay_buffer.size() == 3 * 64 and model.replay_buffer.n_envs == 3
+    # the replay buffer keeps original observations: Pendulum's cos/sin lie in [-1, 1], normalised ones do not
+    assert np.abs(model.replay_buffer.observations[: 3 * 64, :, :2]).max() <= 1.0 + 1e-6
+    assert model._n_qf_updates == 3 * round(0.5 * 64 * 3)
+
+
+def test_subproc_vec_env():
+    env = make_vec_env("Pendulum-v1", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv)
+    try:
+        model = QProp("MlpPolicy", env, seed=0, **SMALL)
+        model.learn(2 * 64 * 2)
+        assert model.replay_buffer.size() == 128
+    finally:
+        env.close()
+
+
+def test_original_scaling_weights_analytic_term_more():
+    """analytic_scaling='original' (the authors' code) leaves the analytic term undivided by std(l)."""
+    grads = {}
+    model = QProp("MlpPolicy", "Pendulum-v1", eta_mode="standard", seed=0, **SMALL)
+    model.learn(128)
+    for scaling in ("consistent", "original"):
+        model.analytic_scaling = scaling  # same parameters, same batch: only the weighting differs
+        th.manual_seed(0)
+        model.env.seed(0)
+        model._last_obs = None
+        grads[scaling] = model.estimate_policy_gradient()
+    # log_std gets no gradient from the analytic term, so it must agree; the mean network's must not
+    assert th.allclose(grads["consistent"]["log_std"], grads["original"]["log_std"])
+    assert not th.allclose(grads["consistent"]["action_net.weight"], grads["original"]["action_net.weight"])

@@ -1,0 +1,68 @@
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_qprop import QProp
+
+SMALL = dict(n_steps=64, batch_size=32, learning_starts=64, buffer_size=10_000, qf_updates_ratio=0.5)
+
+
+def _params(model: QProp) -> dict[str, th.Tensor]:
+    return {k: v.clone() for k, v in model.policy.state_dict().items()}
+
+
+def test_save_load_roundtrip(tmp_path):
+    model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    model.learn(192)
+    obs = model.get_env().observation_space.sample()[None].repeat(5, 0)
+    action_before, _ = model.predict(obs, deterministic=True)
+    params_before = _params(model)
+
+    model.save(tmp_path / "qprop")
+    loaded = QProp.load(tmp_path / "qprop", env=make_vec_env("Pendulum-v1", n_envs=1, seed=0))
+    action_after, _ = loaded.predict(obs, deterministic=True)
+    assert np.allclose(action_before, action_after)
+    # critic and its target go with the model
+    for name, value in _params(loaded).items():
+        assert th.equal(value, params_before[name]), name
+    assert any(name.startswith("qf_target.") for name in params_before)
+    # and so does the critic's optimizer state
+    state = loaded.qf_optimizer.state_dict()["state"]
+    assert state and all(th.equal(state[k]["exp_avg"], model.qf_optimizer.state_dict()["state"][k]["exp_avg"]) for k in state)
+    assert loaded._n_qf_updates == model._n_qf_updates > 0
+    # hyperparameters survive
+    assert loaded.eta_mode == model.eta_mode and loaded.qf_updates_ratio == 0.5
+    # loading to evaluate allocates no replay buffer
+    assert loaded.replay_buffer is None
+
+    # training resumes after load
+    loaded.learn(128, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 192 + 128
+    assert loaded.replay_buffer.size() == 128
+
+
+def test_replay_buffer_save_load(tmp_path):
+    model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    model.learn(128)
+    model.save_replay_buffer(tmp_path / "replay")
+    other = QProp("MlpPolicy", "Pendulum-v1", seed=1, **SMALL)
+    other.load_replay_buffer(tmp_path / "replay")
+    assert other.replay_buffer.size() == 128
+    assert np.array_equal(other.replay_buffer.observations[:128], model.replay_buffer.observations[:128])
+    assert np.array_equal(other.replay_buffer.rewards[:128], model.replay_buffer.rewards[:128])
+    other.learn(64)  # learn keeps the loaded buffer
+    assert other.replay_buffer.size() == 128 + 64
+
+
+@pytest.mark.parametrize("policy_update", ["trpo", "adam"])
+def test_same_seed_same_results(policy_update):
+    def run() -> dict[str, th.Tensor]:
+        model = QProp("MlpPolicy", "Pendulum-v1", seed=3, policy_update=policy_update, policy_gradient_steps=3, **SMALL)
+        model.learn(256)
+        return _params(model)
+
+    first, second = run(), run()
+    assert all(th.equal(first[name], second[name]) for name in first)
+    third = QProp("MlpPolicy", "Pendulum-v1", seed=4, **SMALL).learn(256)
+    assert not all(th.equal(first[name], value) for name, value in _params(third).items())
