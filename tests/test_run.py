@@ -88,3 +88,9 @@ def test_original_scaling_weights_analytic_term_more():
     # log_std gets no gradient from the analytic term, so it must agree; the mean network's must not
     assert th.allclose(grads["consistent"]["log_std"], grads["original"]["log_std"])
     assert not th.allclose(grads["consistent"]["action_net.weight"], grads["original"]["action_net.weight"])
+
+
+def test_tensorboard_and_progress_bar(tmp_path):
+    model = QProp("MlpPolicy", "Pendulum-v1", tensorboard_log=str(tmp_path), seed=0, **SMALL)
+    model.learn(128, progress_bar=True)
+    assert list(tmp_path.glob("QProp_1/events.out.tfevents.*"))

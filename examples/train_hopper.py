@@ -1,0 +1,83 @@
+"""
+Train QProp (conservative, trust-region update) on Hopper-v5, evaluate it along the way and plot the learning curve.
+
+    python examples/train_hopper.py                     # 200k steps, about 5 minutes on one core
+    python examples/train_hopper.py --timesteps 1000000 --eta-mode standard
+
+Writes the model, its VecNormalize statistics, the evaluations and a PNG learning curve to --output.
+"""
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+
+from sb3_qprop import QProp
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="Hopper-v5")
+    parser.add_argument("--timesteps", type=int, default=200_000)
+    parser.add_argument("--eta-mode", default="conservative", choices=["conservative", "aggressive", "standard", "none"])
+    parser.add_argument("--policy-update", default="trpo", choices=["trpo", "adam"])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-freq", type=int, default=10_000)
+    parser.add_argument("--output", type=Path, default=Path("runs/hopper"))
+    parser.add_argument("--tensorboard", action="store_true", help="also log to tensorboard (needs tensorboard installed)")
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    args.output.mkdir(parents=True, exist_ok=True)
+
+    env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed), gamma=0.99)
+    eval_env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed + 1000), training=False, norm_reward=False)
+    model = QProp(
+        "MlpPolicy",
+        env,
+        n_steps=1000,  # the paper's smallest batch: enough updates within a short budget
+        learning_starts=5000,
+        eta_mode=args.eta_mode,
+        policy_update=args.policy_update,
+        seed=args.seed,
+        verbose=1,
+        tensorboard_log=str(args.output / "tb") if args.tensorboard else None,
+    )
+    # EvalCallback syncs the VecNormalize statistics of the training env into the eval env.
+    eval_callback = EvalCallback(
+        eval_env, eval_freq=args.eval_freq, n_eval_episodes=5, log_path=str(args.output), best_model_save_path=None
+    )
+    model.learn(args.timesteps, callback=eval_callback, progress_bar=False)
+    model.save(args.output / "qprop_model")
+    env.save(str(args.output / "vecnormalize.pkl"))
+
+    evaluations = np.load(args.output / "evaluations.npz")
+    steps, returns = evaluations["timesteps"], evaluations["results"].mean(axis=1)
+    print(f"\n{args.env}: evaluation return (mean of 5 episodes, deterministic policy)")
+    for step, value in zip(steps, returns, strict=True):
+        print(f"  {step:>9d} steps  {value:8.1f}")
+    print(f"best {returns.max():.1f}, final {returns[-1]:.1f}; model and curve in {args.output}/")
+
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, ax = plt.subplots(figsize=(6, 4))
+    spread = evaluations["results"].std(axis=1)
+    ax.plot(steps, returns, label=f"QProp ({args.eta_mode}, {args.policy_update})")
+    ax.fill_between(steps, returns - spread, returns + spread, alpha=0.3)
+    ax.set(xlabel="environment steps", ylabel="evaluation return", title=args.env)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(args.output / "learning_curve.png", dpi=100)
+    print(f"learning curve: {args.output / 'learning_curve.png'}")
+
+
+if __name__ == "__main__":
+    main()
