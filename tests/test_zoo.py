@@ -1,0 +1,275 @@
+"""rl-zoo3 integration: ``python -m sb3_qprop.zoo`` trains, evaluates, tunes and plots QProp, PPO and TRPO."""
+
+import inspect
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import optuna
+import pytest
+import yaml
+from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
+from rl_zoo3.utils import ALGOS
+from sb3_contrib import TRPO
+from stable_baselines3 import PPO
+
+from sb3_qprop import QProp
+from sb3_qprop.zoo import add_default_conf_file, default_conf_file, hyperparams_dir, register
+from sb3_qprop.zoo.hyperparams_opt import N_STEPS_CHOICES_ENV, sample_qprop_params
+
+ROOT = Path(__file__).resolve().parents[1]
+ENVS = [
+    "Ant-v5",
+    "HalfCheetah-v5",
+    "Hopper-v5",
+    "Humanoid-v5",
+    "Reacher-v5",
+    "Swimmer-v5",
+    "Walker2d-v5",
+    "InvertedPendulum-v5",
+    "InvertedDoublePendulum-v5",
+    "Pendulum-v1",
+]
+CLASSES = {"qprop": QProp, "ppo": PPO, "trpo": TRPO}
+# Keys of an rl-zoo3 YAML entry that ExperimentManager consumes instead of passing them to the algorithm.
+ZOO_KEYS = {"n_timesteps", "normalize", "n_envs", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback", "env_kwargs"}
+
+# Tiny runs: 1024 steps of Pendulum-v1 in batches of 256 (one env), evaluated twice.
+ENV = "Pendulum-v1"
+TINY = ["--env", ENV, "-n", "1024", "--eval-freq", "512", "--eval-episodes", "2", "--num-threads", "1", "--seed", "0"]
+TINY_HYPERPARAMS = ["n_steps:256", "n_envs:1"]
+QPROP_TINY_HYPERPARAMS = [*TINY_HYPERPARAMS, "learning_starts:256"]
+PIPE = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
+
+
+def zoo_command(*args: str | Path) -> list[str]:
+    return [sys.executable, "-m", "sb3_qprop.zoo", *map(str, args)]
+
+
+def zoo(*args: str | Path, cwd: Path, env: dict[str, str] | None = None) -> str:
+    """Run ``python -m sb3_qprop.zoo ARGS``, check that it succeeds and return its output."""
+    result = subprocess.run(
+        zoo_command(*args), cwd=cwd, env=env or SUBPROCESS_ENV, capture_output=True, text=True, timeout=300
+    )
+    assert result.returncode == 0, f"{args}\n{result.stdout[-4000:]}\n{result.stderr[-4000:]}"
+    return result.stdout
+
+
+def read_yaml(path: Path) -> dict:
+    """:return: a YAML file rl-zoo3 wrote (args.yml and config.yml hold Python objects)"""
+    return dict(yaml.load(path.read_text(), Loader=yaml.UnsafeLoader))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, tuple[Path, str]]:
+    """One tiny training run per algorithm, with identical settings, in one log folder: algo -> (run folder, output)."""
+    log_folder = tmp_path_factory.mktemp("logs")
+    results = {}
+    for algo in CLASSES:
+        hyperparams = QPROP_TINY_HYPERPARAMS if algo == "qprop" else TINY_HYPERPARAMS
+        extra = ["--save-replay-buffer"] if algo == "qprop" else []
+        output = zoo("train", "--algo", algo, *TINY, "-f", log_folder, "--hyperparams", *hyperparams, *extra, cwd=log_folder)
+        results[algo] = (log_folder / algo / f"{ENV}_1", output)
+    return results
+
+
+def test_register():
+    register()
+    assert ALGOS["qprop"] is QProp
+    assert HYPERPARAMS_SAMPLER["qprop"] is sample_qprop_params
+    assert HYPERPARAMS_CONVERTER["qprop"]({"n_steps": 1000}) == {"n_steps": 1000}
+
+
+@pytest.mark.parametrize("algo", list(CLASSES))
+def test_hyperparams_cover_envs(algo):
+    entries = yaml.safe_load((hyperparams_dir() / f"{algo}.yml").read_text())
+    signature = inspect.signature(CLASSES[algo].__init__).parameters
+    for env_id in ENVS:
+        assert env_id in entries, f"{env_id} missing in {algo}.yml"
+        entry = entries[env_id]
+        assert entry["policy"] == "MlpPolicy" and entry["n_timesteps"] > 0
+        unknown = set(entry) - ZOO_KEYS - set(signature)
+        assert not unknown, f"{algo}.yml, {env_id}: {unknown} are not {CLASSES[algo].__name__} arguments"
+    if algo == "qprop":
+        for env_id in ENVS:
+            # The paper's settings (Appendix D)
+            paper = dict(gamma=0.99, gae_lambda=0.97, target_kl=0.01, qf_learning_rate=1e-3, qf_batch_size=64)
+            paper.update(qf_updates_ratio=1.0, buffer_size=1_000_000, tau=0.001, eta_mode="conservative")
+            assert {key: entries[env_id][key] for key in paper} == paper
+            assert entries[env_id]["policy_update"] == "trpo"
+            assert entries[env_id]["n_steps"] == 1000
+
+
+def test_hyperparams_folder_is_the_source_folder():
+    # Editable install or source checkout: the canonical files, no copies.
+    assert hyperparams_dir().resolve() == (ROOT / "hyperparams").resolve()
+
+
+def test_default_conf_file():
+    folder = hyperparams_dir()
+    assert default_conf_file("qprop", "Hopper-v5") == folder / "qprop.yml"
+    assert default_conf_file("qprop", "CartPole-v1") == folder / "qprop.yml"  # its "default" entry: rl-zoo3 has none
+    assert default_conf_file("ppo", "Hopper-v5") == folder / "ppo.yml"
+    assert default_conf_file("trpo", "Pendulum-v1") == folder / "trpo.yml"
+    assert default_conf_file("ppo", "CartPole-v1") is None  # rl-zoo3's own ppo.yml
+    assert default_conf_file("sac", "Hopper-v5") is None
+    argv = ["--algo", "qprop", "--env", "Hopper-v5", "-n", "10"]
+    assert add_default_conf_file(argv) == [*argv, "--conf-file", str(folder / "qprop.yml")]
+    assert add_default_conf_file(["--env", "Hopper-v5"])[-1] == str(folder / "ppo.yml")  # rl-zoo3's default algo
+    for given in (["-conf", "my.yml"], ["--conf-file", "my.yml"], ["--conf-file=my.yml"], ["--conf", "my.yml"]):
+        assert add_default_conf_file(["--algo", "qprop", *given]) == ["--algo", "qprop", *given]
+
+
+def test_sampler_covers_the_paper_sweep(monkeypatch):
+    monkeypatch.delenv(N_STEPS_CHOICES_ENV, raising=False)
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    study.optimize(lambda trial: float(len(sample_qprop_params(trial, 1, 1, {}))), n_trials=1)
+    choices = {name: tuple(dist.choices) for name, dist in study.trials[0].distributions.items()}  # type: ignore[attr-defined]
+    assert choices == {
+        "n_steps": (1000, 5000, 25000),
+        "target_kl": (0.1, 0.01, 0.001),
+        "qf_learning_rate": (1e-3, 1e-4),
+        "qf_updates_ratio": (0.1, 0.5, 1.0),
+        "eta_mode": ("conservative", "aggressive", "standard"),
+    }
+    QProp("MlpPolicy", ENV, **sample_qprop_params(optuna.trial.FixedTrial(study.trials[0].params), 1, 1, {}))
+    monkeypatch.setenv(N_STEPS_CHOICES_ENV, "128,256")
+    params = sample_qprop_params(optuna.trial.FixedTrial({**study.trials[0].params, "n_steps": 128}), 1, 1, {})
+    assert params["n_steps"] == 128
+    monkeypatch.setenv(N_STEPS_CHOICES_ENV, "1,x")
+    with pytest.raises(ValueError, match=N_STEPS_CHOICES_ENV):
+        sample_qprop_params(optuna.trial.FixedTrial(study.trials[0].params), 1, 1, {})
+
+
+@pytest.mark.parametrize("algo", list(CLASSES))
+def test_train(runs, algo):
+    run, output = runs[algo]
+    conf_file = hyperparams_dir() / f"{algo}.yml"
+    assert f"Loading hyperparameters from: {conf_file}" in output
+    assert (run / f"{ENV}.zip").is_file() and (run / "best_model.zip").is_file()
+    assert (run / "0.monitor.csv").is_file()
+    evaluations = np.load(run / "evaluations.npz")
+    assert list(evaluations["timesteps"]) == [512, 1024] and evaluations["results"].shape == (2, 2)
+    args = read_yaml(run / ENV / "args.yml")
+    assert args["algo"] == algo and args["conf_file"] == str(conf_file)
+    config = read_yaml(run / ENV / "config.yml")
+    assert config["n_steps"] == 256 and config["n_envs"] == 1
+    if algo == "qprop":
+        assert config["learning_starts"] == 256 and config["normalize"] is True
+        assert (run / ENV / "vecnormalize.pkl").is_file()
+        assert (run / "replay_buffer.pkl").is_file()  # --save-replay-buffer: QProp has one
+
+
+def test_enjoy(runs):
+    run, _ = runs["qprop"]
+    output = zoo("enjoy", "--algo", "qprop", "--env", ENV, "-f", run.parents[1], "--no-render", "-n", "400", cwd=run)
+    assert "Loading saved VecNormalize stats" in output or "Loading running average" in output
+    assert "2 Episodes" in output and "Mean reward" in output
+
+
+def test_load_does_not_allocate_replay_buffer(runs):
+    run, _ = runs["qprop"]
+    model = QProp.load(run / f"{ENV}.zip")
+    assert model.replay_buffer is None
+    assert model.predict(np.zeros((1, 3), dtype=np.float32), deterministic=True)[0].shape == (1, 1)
+    assert model.replay_buffer is None
+
+
+def test_continue_training_reloads_replay_buffer(runs):
+    run, _ = runs["qprop"]
+    log_folder = run.parents[1]
+    args = ["--algo", "qprop", *TINY, "-n", "256", "--eval-freq", "-1", "-f", log_folder, "-i", run / f"{ENV}.zip"]
+    output = zoo("train", *args, "--hyperparams", *QPROP_TINY_HYPERPARAMS, cwd=log_folder)
+    assert "Loading pretrained agent" in output and "Loading replay buffer" in output
+    continued = sorted((log_folder / "qprop").glob(f"{ENV}_*"))[-1]
+    assert continued != run and (continued / f"{ENV}.zip").is_file()
+
+
+def test_plots(runs):
+    log_folder = runs["qprop"][0].parents[1]
+    args = ["-e", ENV, "-f", log_folder, "--no-display", "-o", log_folder / "results"]
+    output = zoo("all_plots", "-a", "qprop", "ppo", "trpo", *args, cwd=log_folder)
+    for algo in ("QPROP", "PPO", "TRPO"):
+        assert algo in output
+    assert (log_folder / "results.pkl").is_file()
+    zoo("plot_train", "-a", "qprop", "-e", ENV, "-f", log_folder, cwd=log_folder)
+
+
+def optimize_args(log_folder: Path, *extra: str | Path) -> list[str | Path]:
+    """``train --optimize`` of QProp with a tiny budget: 512 steps of Pendulum per trial, one evaluation."""
+    return [
+        "train", "--algo", "qprop", "--env", ENV, "-optimize", "-n", "512", "--n-evaluations", "1", "--eval-episodes", "1",
+        "--no-optim-plots", "--num-threads", "1", "-f", log_folder, "--hyperparams", "learning_starts:128", *extra,
+    ]  # fmt: skip
+
+
+#: The paper's batch sizes are too large for test budgets.
+OPTIMIZE_ENV = {**SUBPROCESS_ENV, N_STEPS_CHOICES_ENV: "128,256"}
+
+
+def test_optimize(tmp_path):
+    output = zoo(*optimize_args(tmp_path, "--n-trials", "2", "--seed", "0"), cwd=tmp_path, env=OPTIMIZE_ENV)
+    assert "Number of finished trials:  2" in output
+    (report,) = (tmp_path / "qprop").glob(f"report_{ENV}_2-trials-512-*.csv")
+    lines = report.read_text().splitlines()
+    header = lines[0].split(",")
+    assert len(lines) == 3 and "params_eta_mode" in header and "params_qf_updates_ratio" in header
+    assert all(line.split(",")[header.index("state")] == "COMPLETE" for line in lines[1:])
+
+
+def test_workers_share_one_storage(tmp_path):
+    """Two worker processes, one optuna journal file: the study holds the trials of both; a trial can then be trained."""
+    storage = tmp_path / "qprop_study.log"
+    shared = ["--storage", storage, "--study-name", "shared", "--n-trials", "1"]
+    workers = []
+    for seed in (1, 2):
+        folder = tmp_path / f"worker{seed}"
+        command = zoo_command(*optimize_args(folder, *shared, "--seed", str(seed)))
+        workers.append(subprocess.Popen(command, cwd=tmp_path, env=OPTIMIZE_ENV, **PIPE))
+    outputs = [worker.communicate(timeout=300)[0].decode() for worker in workers]
+    for worker, output in zip(workers, outputs, strict=True):
+        assert worker.returncode == 0, output[-4000:]
+    study = optuna.load_study(
+        study_name="shared", storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage)))
+    )
+    assert [trial.state for trial in study.trials] == [optuna.trial.TrialState.COMPLETE] * 2
+    # Each worker ran one trial and wrote its own report.
+    for seed in (1, 2):
+        assert len(list((tmp_path / f"worker{seed}" / "qprop").glob("report_*.csv"))) == 1
+
+    # Train with the hyperparameters of a trial (rl-zoo3 ignores --trial-id 0, so take trial 1).
+    trial = study.trials[1]
+    args = [*TINY, "-n", "256", "--eval-freq", "-1", "--hyperparams", "learning_starts:128", "-f", tmp_path / "best"]
+    zoo("train", "--algo", "qprop", *args, "--storage", storage, "--study-name", "shared", "--trial-id", "1", cwd=tmp_path)
+    config = read_yaml(tmp_path / "best" / "qprop" / f"{ENV}_1" / ENV / "config.yml")
+    assert {key: config[key] for key in trial.params} == trial.params
+
+
+def test_installed_package_holds_hyperparams(tmp_path):
+    """A non-editable install holds every package and the YAMLs, and the zoo finds them there."""
+    pytest.importorskip("setuptools")
+    source = tmp_path / "src"  # a copy, so that the build leaves nothing in the checkout
+    for folder in ("sb3_qprop", "hyperparams"):
+        shutil.copytree(ROOT / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md"):
+        if (ROOT / name).is_file():
+            shutil.copy(ROOT / name, source / name)
+    target = tmp_path / "site"
+    pip = [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation", "--target", target, source]
+    result = subprocess.run(pip, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    for package in ROOT.joinpath("sb3_qprop").rglob("__init__.py"):
+        assert (target / package.relative_to(ROOT)).is_file(), f"{package.parent.name} is not installed"
+    for yml in (ROOT / "hyperparams").glob("*.yml"):
+        assert (target / "sb3_qprop" / "hyperparams" / yml.name).is_file()
+    check = "import sb3_qprop, sb3_qprop.zoo as z; print(sb3_qprop.__file__); print(z.default_conf_file('qprop', 'Hopper-v5'))"
+    env = {**SUBPROCESS_ENV, "PYTHONPATH": str(target)}
+    result = subprocess.run([sys.executable, "-c", check], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-4000:]
+    module_file, conf_file = result.stdout.split()
+    assert Path(module_file).is_relative_to(target)
+    assert Path(conf_file) == target / "sb3_qprop" / "hyperparams" / "qprop.yml"
