@@ -107,5 +107,5 @@ def main(argv: Sequence[str] | None = None) -> None:
     module_name, function_name = SCRIPTS[script].split(":")
     function = getattr(importlib.import_module(module_name), function_name)
     # rl-zoo3's scripts parse sys.argv.
-    sys.argv = [f"{sys.argv[0]} {script}", *args]
+    sys.argv = [f"python -m sb3_qprop.zoo {script}", *args]
     function()
