@@ -1,0 +1,538 @@
+"""
+Benchmark runner: QProp vs sb3-contrib TRPO vs SB3 PPO through rl-zoo3 (``python -m sb3_qprop.zoo train``).
+
+Every (algo, env, seed[, variant]) of the grid runs as its own single-threaded subprocess with the same step budget
+and evaluation protocol (rl-zoo3's ``EvalCallback``: every ``--eval-freq`` env steps, ``--eval-episodes``
+deterministic episodes on a separate eval env), into its own folder ``RESULTS/runs/<name>/`` with
+``name = <algo>[-<variant>]_<env>_s<seed>``::
+
+    RESULTS/runs/<name>/
+        stdout.log, stderr.log        output of the zoo process
+        <algo>/<env>_1/               rl-zoo3's log folder (evaluations.npz, <rank>.monitor.csv, model zip, <env>/config.yml)
+        result.json                   written last, only after a successful run (see ``collect_result``)
+
+Resumable: a run whose ``result.json`` exists is skipped, a run folder without it (interrupted or failed) is deleted
+and the run redone from scratch, so a partial run is never read.
+
+Example (the main comparison)::
+
+    python benchmarks/run.py --algos qprop trpo ppo --envs Hopper-v5 HalfCheetah-v5 Walker2d-v5 --seeds 0 1 2 --steps 300000
+"""
+
+import argparse
+import contextlib
+import csv
+import datetime
+import fcntl
+import importlib.metadata
+import json
+import os
+import platform
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_RESULTS = ROOT / "benchmarks" / "results"
+
+#: QProp ablation (``--ablation``): control-variate variants and the authors' scaling of the analytic term.
+#: Values are rl-zoo3 ``--hyperparams`` items, which rl-zoo3 evaluates as Python: strings need inner quotes.
+ABLATION_VARIANTS = {
+    "none": ["eta_mode:'none'"],
+    "standard": ["eta_mode:'standard'"],
+    "conservative": ["eta_mode:'conservative'"],
+    "aggressive": ["eta_mode:'aggressive'"],
+    "original-scaling": ["eta_mode:'conservative'", "analytic_scaling:'original'"],
+}
+
+#: Distributions whose versions go into every result.json.
+PACKAGES = ["torch", "stable-baselines3", "sb3-contrib", "rl-zoo3", "gymnasium", "mujoco", "sb3-qprop", "numpy"]
+
+
+@dataclass
+class RunSpec:
+    """One run of the grid."""
+
+    algo: str
+    env: str
+    seed: int
+    variant: str | None = None
+    #: rl-zoo3 ``--hyperparams`` items (``key:python_expression``), in order; later keys win
+    hyperparams: list[str] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        """Folder name: ``<algo>[-<variant>]_<env>_s<seed>``."""
+        return f"{self.algo}{'-' + self.variant if self.variant else ''}_{self.env}_s{self.seed}"
+
+
+def log(message: str) -> None:
+    """Print a time-stamped progress line (flushed, for background logs)."""
+    print(f"[{datetime.datetime.now().strftime('%Y-%m-%d %H:%M:%S')}] {message}", flush=True)
+
+
+def parse_variant(text: str) -> tuple[str, list[str]]:
+    """
+    :param text: ``name=key:value [key:value ...]`` (items separated by whitespace, so no spaces inside a value)
+    :return: the variant name and its rl-zoo3 ``--hyperparams`` items
+    """
+    name, sep, items = text.partition("=")
+    if not sep or not name or "_" in name or "/" in name:
+        raise ValueError(f"variant {text!r}: expected NAME=key:value [key:value ...] (NAME without '_' or '/')")
+    hyperparams = items.split()
+    for item in hyperparams:
+        if ":" not in item:
+            raise ValueError(f"variant {text!r}: item {item!r} is not key:value")
+    return name, hyperparams
+
+
+def split_algo_prefix(item: str) -> tuple[str | None, str]:
+    """
+    :param item: ``[ALGO/]key:value``
+    :return: the algo (None: every algo) and the rl-zoo3 item ``key:value``
+    """
+    if ":" not in item:
+        raise ValueError(f"--hyperparams item {item!r} is not [ALGO/]key:value")
+    slash = item.find("/")
+    if 0 <= slash < item.index(":"):
+        algo = item[:slash]
+        return (None if algo in ("", "*") else algo), item[slash + 1 :]
+    return None, item
+
+
+def merge_hyperparams(*groups: list[str]) -> list[str]:
+    """
+    :param groups: lists of ``key:value`` items
+    :return: one item per key, the last one given for it winning (rl-zoo3 builds a dict the same way)
+    """
+    merged: dict[str, str] = {}
+    for group in groups:
+        for item in group:
+            merged[item.split(":", 1)[0]] = item
+    return list(merged.values())
+
+
+def build_grid(args: argparse.Namespace) -> list[RunSpec]:
+    """
+    :param args: parsed command line
+    :return: the runs, in launch order (seed-major so that early results cover every algo and env)
+    """
+    extra: dict[str | None, list[str]] = {}
+    for item in args.hyperparams:
+        algo, hp = split_algo_prefix(item)
+        extra.setdefault(algo, []).append(hp)
+    variants = dict(ABLATION_VARIANTS) if args.ablation else {}
+    variants.update(parse_variant(text) for text in args.variants)
+    runs = []
+    for seed in args.seeds:
+        for env in args.envs:
+            for algo in args.algos:
+                base = merge_hyperparams(extra.get(None, []), extra.get(algo, []))
+                if variants and algo in args.variant_algos:
+                    for variant, hyperparams in variants.items():
+                        runs.append(RunSpec(algo, env, seed, variant, merge_hyperparams(base, hyperparams)))
+                else:
+                    runs.append(RunSpec(algo, env, seed, None, base))
+    names = [run.name for run in runs]
+    duplicates = sorted({name for name in names if names.count(name) > 1})
+    if duplicates:
+        raise ValueError(f"duplicate run names: {duplicates}")
+    return runs
+
+
+def zoo_command(run: RunSpec, run_dir: Path, args: argparse.Namespace) -> list[str]:
+    """
+    :return: the ``python -m sb3_qprop.zoo train`` command of ``run``, logging into ``run_dir``
+    """
+    command = [
+        sys.executable,
+        "-m",
+        "sb3_qprop.zoo",
+        "train",
+        "--algo",
+        run.algo,
+        "--env",
+        run.env,
+        "-n",
+        str(args.steps),
+        "--seed",
+        str(run.seed),
+        "-f",
+        str(run_dir),
+        "--eval-freq",
+        str(args.eval_freq),
+        "--eval-episodes",
+        str(args.eval_episodes),
+        "--n-eval-envs",
+        "1",
+        "--num-threads",
+        "1",
+        "--vec-env",
+        "dummy",
+        "--device",
+        args.device,
+    ]
+    if run.hyperparams:
+        command += ["--hyperparams", *run.hyperparams]
+    return command
+
+
+def versions() -> dict[str, str]:
+    """:return: python's and the installed distributions' versions (the runs use this same interpreter)"""
+    result = {"python": platform.python_version()}
+    for package in PACKAGES:
+        try:
+            result[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            result[package] = "not installed"
+    return result
+
+
+def machine() -> dict[str, Any]:
+    """:return: platform, CPU model and core counts"""
+    cpu_model = platform.processor() or "unknown"
+    with contextlib.suppress(OSError), open("/proc/cpuinfo") as file:
+        for line in file:
+            if line.startswith("model name"):
+                cpu_model = line.split(":", 1)[1].strip()
+                break
+    info: dict[str, Any] = {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu_model": cpu_model,
+        "cpu_count": os.cpu_count(),
+    }
+    if hasattr(os, "sched_getaffinity"):
+        info["cpus_available"] = len(os.sched_getaffinity(0))
+    return info
+
+
+def git_info() -> dict[str, Any]:
+    """:return: commit and dirty flag of the source checkout (empty if not a git checkout)"""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return {}
+    return {"commit": commit.strip(), "dirty": bool(status.strip())}
+
+
+def to_jsonable(value: Any) -> Any:
+    """:return: ``value`` with containers converted recursively and anything not JSON-native as its ``str``"""
+    if isinstance(value, dict):
+        return {str(key): to_jsonable(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(item) for item in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return str(value)
+
+
+def read_monitor(log_dir: Path) -> tuple[dict[str, list], int]:
+    """
+    Training episodes from the Monitor csv files of the training env (``<rank>.monitor.csv``, one per sub-env).
+
+    The sub-envs of a ``DummyVecEnv`` step in lockstep, so an episode that ends after ``c`` steps of its sub-env
+    ends at ``n_envs * c`` total env steps; episodes are ordered by that, then by rank.
+
+    :param log_dir: rl-zoo3's log folder of the run
+    :return: ``{"timesteps", "episodes", "returns", "lengths"}`` (cumulative env steps and episode count at the end
+        of each episode, its return and length), and ``n_envs``
+    """
+    files = sorted(log_dir.glob("*.monitor.csv"), key=lambda path: int(path.name.split(".")[0]))
+    if not files:
+        raise FileNotFoundError(f"no monitor csv in {log_dir}")
+    n_envs = len(files)
+    rows = []
+    for rank, path in enumerate(files):
+        with path.open() as file:
+            next(file)  # JSON header line
+            steps = 0
+            for row in csv.DictReader(file):
+                steps += int(row["l"])
+                rows.append((n_envs * steps, rank, float(row["r"]), int(row["l"])))
+    rows.sort()
+    return {
+        "timesteps": [row[0] for row in rows],
+        "episodes": list(range(1, len(rows) + 1)),
+        "returns": [row[2] for row in rows],
+        "lengths": [row[3] for row in rows],
+    }, n_envs
+
+
+def collect_result(
+    run: RunSpec, run_dir: Path, command: list[str], args: argparse.Namespace, wall_time: float, started_at: str
+) -> dict[str, Any]:
+    """
+    Read a finished run's rl-zoo3 outputs into the contents of its ``result.json``.
+
+    :return: the result: run identity and settings, eval curve (``eval.timesteps``, ``eval.mean_returns``, per-episode
+        ``eval.returns``), training episodes (see :func:`read_monitor`), hyperparameters as rl-zoo3 saved them,
+        wall time, command lines, versions and machine
+    """
+    log_dirs = sorted((run_dir / run.algo).glob(f"{run.env}_*"))
+    if len(log_dirs) != 1:
+        raise RuntimeError(f"expected one rl-zoo3 log folder in {run_dir / run.algo}, found {len(log_dirs)}")
+    log_dir = log_dirs[0]
+    evaluations = np.load(log_dir / "evaluations.npz")
+    episodes, n_envs = read_monitor(log_dir)
+    config_path = log_dir / run.env / "config.yml"
+    with config_path.open() as file:
+        config = dict(yaml.load(file, Loader=yaml.UnsafeLoader))  # written by rl-zoo3 as an OrderedDict
+    trained_timesteps = None
+    with contextlib.suppress(OSError, KeyError, ValueError), zipfile.ZipFile(log_dir / f"{run.env}.zip") as archive:
+        trained_timesteps = json.loads(archive.read("data"))["num_timesteps"]
+    return {
+        "name": run.name,
+        "algo": run.algo,
+        "variant": run.variant,
+        "env": run.env,
+        "seed": run.seed,
+        "steps": args.steps,
+        "trained_timesteps": trained_timesteps,
+        "n_envs": n_envs,
+        "eval_freq": args.eval_freq,
+        "eval_episodes": args.eval_episodes,
+        "deterministic_eval": True,
+        "hyperparams_override": run.hyperparams,
+        "hyperparams": to_jsonable(config),
+        "eval": {
+            "timesteps": evaluations["timesteps"].tolist(),
+            "mean_returns": evaluations["results"].mean(axis=1).tolist(),
+            "returns": evaluations["results"].tolist(),
+            "ep_lengths": evaluations["ep_lengths"].tolist(),
+        },
+        "train_episodes": episodes,
+        "wall_time_s": wall_time,
+        "started_at": started_at,
+        "finished_at": datetime.datetime.now().isoformat(timespec="seconds"),
+        "command": shlex.join(command),
+        "environment_variables": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+        "runner_command": shlex.join([sys.executable, *sys.argv]),
+        "zoo_log_dir": str(log_dir.relative_to(run_dir)),
+        "versions": versions(),
+        "machine": machine(),
+        "git": git_info(),
+    }
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file, then rename)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w") as file:
+        json.dump(data, file, indent=1)
+    os.replace(tmp, path)
+
+
+@dataclass
+class Running:
+    """A launched run."""
+
+    run: RunSpec
+    run_dir: Path
+    command: list[str]
+    process: subprocess.Popen
+    start: float
+    started_at: str
+    files: list[Any]
+
+
+def last_eval_step(run_dir: Path) -> str:
+    """:return: the latest eval timestep of a running run, for heartbeat lines ("-" before the first eval)"""
+    with contextlib.suppress(Exception):
+        path = next(run_dir.glob("*/*/evaluations.npz"))
+        with np.load(path) as evaluations:
+            return f"last eval at {int(evaluations['timesteps'][-1])} steps: {float(evaluations['results'][-1].mean()):.1f}"
+    return "no eval yet"
+
+
+def launch(run: RunSpec, run_dir: Path, args: argparse.Namespace) -> Running:
+    """Start the zoo subprocess of ``run`` (single-threaded), with its output logged in ``run_dir``."""
+    run_dir.mkdir(parents=True)
+    command = zoo_command(run, run_dir, args)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    (run_dir / "command.txt").write_text(shlex.join(command) + "\n")
+    stdout = (run_dir / "stdout.log").open("w")
+    stderr = (run_dir / "stderr.log").open("w")
+    # Own session: a Ctrl-C in the runner's terminal reaches the runner only, which then stops its runs itself.
+    process = subprocess.Popen(command, stdout=stdout, stderr=stderr, env=env, cwd=ROOT, start_new_session=True)
+    started_at = datetime.datetime.now().isoformat(timespec="seconds")
+    return Running(run, run_dir, command, process, time.time(), started_at, [stdout, stderr])
+
+
+def finish(running: Running, args: argparse.Namespace) -> dict[str, Any] | None:
+    """
+    Collect a finished run and write its ``result.json``.
+
+    :return: the result, or None if the run failed (its folder is kept, without ``result.json``, for inspection)
+    """
+    wall_time = time.time() - running.start
+    for file in running.files:
+        file.close()
+    name = running.run.name
+    if running.process.returncode != 0:
+        tail = (running.run_dir / "stderr.log").read_text(errors="replace").strip().splitlines()[-5:]
+        log(f"FAILED {name}: exit code {running.process.returncode} after {wall_time:.0f} s; stderr tail:")
+        for line in tail:
+            print(f"    {line}", flush=True)
+        return None
+    try:
+        result = collect_result(running.run, running.run_dir, running.command, args, wall_time, running.started_at)
+    except Exception as error:
+        log(f"FAILED {name}: could not read its outputs: {error!r}")
+        return None
+    write_json(running.run_dir / "result.json", result)
+    returns = result["eval"]["mean_returns"]
+    final = np.mean(returns[-3:]) if returns else float("nan")
+    log(
+        f"done {name} in {wall_time:.0f} s: {len(returns)} evals, max eval {max(returns, default=float('nan')):.1f}, "
+        f"final (last 3) {final:.1f}, {len(result['train_episodes']['returns'])} training episodes"
+    )
+    return result
+
+
+def check_existing(run: RunSpec, result_path: Path, args: argparse.Namespace) -> None:
+    """Warn when a kept result was run with other settings than the ones asked for now."""
+    with result_path.open() as file:
+        result = json.load(file)
+    asked = {
+        "steps": args.steps,
+        "eval_freq": args.eval_freq,
+        "eval_episodes": args.eval_episodes,
+        "hyperparams_override": run.hyperparams,
+    }
+    diff = {key: (result.get(key), value) for key, value in asked.items() if result.get(key) != value}
+    if diff:
+        log(f"WARNING {run.name}: kept result.json differs from this command (kept, asked): {diff}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """
+    Run the grid.
+
+    :param argv: command line arguments (default: ``sys.argv[1:]``)
+    :return: exit status: 0 if every run has its result.json, 1 otherwise
+    """
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algos", nargs="+", default=["qprop", "trpo", "ppo"], help="rl-zoo3 algorithms (qprop, trpo, ppo)")
+    parser.add_argument("--envs", nargs="+", default=["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"], help="environment ids")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="random seeds (one run each)")
+    parser.add_argument("--steps", type=int, default=300_000, help="env steps per run (rl-zoo3 -n), the same for all")
+    parser.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every this many env steps")
+    parser.add_argument("--eval-episodes", type=int, default=5, help="deterministic episodes per evaluation")
+    parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (each single-threaded)")
+    parser.add_argument("--results", type=Path, default=DEFAULT_RESULTS, help="results folder (runs go to RESULTS/runs/)")
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        default=[],
+        metavar="NAME=HYPERPARAMS",
+        help="QProp variants, each 'NAME=key:value [key:value ...]' with rl-zoo3 --hyperparams items (evaluated as "
+        "Python, so strings need inner quotes, e.g. \"none=eta_mode:'none'\"); each replaces the plain run of the "
+        "--variant-algos",
+    )
+    parser.add_argument(
+        "--ablation",
+        action="store_true",
+        help="add the QProp ablation variants: " + ", ".join(f"{k}=({' '.join(v)})" for k, v in ABLATION_VARIANTS.items()),
+    )
+    parser.add_argument("--variant-algos", nargs="+", default=["qprop"], help="algorithms the variants apply to")
+    parser.add_argument(
+        "--hyperparams",
+        nargs="+",
+        default=[],
+        metavar="[ALGO/]KEY:VALUE",
+        help="extra rl-zoo3 --hyperparams items for every run, or only for ALGO's runs with the ALGO/ prefix "
+        "(e.g. qprop/n_steps:256 ppo/n_steps:256); variants override them",
+    )
+    parser.add_argument("--device", default="cpu", help="PyTorch device of the runs")
+    parser.add_argument("--heartbeat", type=float, default=600.0, help="seconds between status lines of running runs")
+    parser.add_argument("--dry-run", action="store_true", help="print the runs and their commands, run nothing")
+    args = parser.parse_args(argv)
+
+    try:
+        runs = build_grid(args)
+    except ValueError as error:
+        parser.error(str(error))
+    runs_dir = args.results.resolve() / "runs"
+    if args.dry_run:
+        for run in runs:
+            print(f"{run.name}: {shlex.join(zoo_command(run, runs_dir / run.name, args))}")
+        return 0
+
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    lock = (runs_dir / ".lock").open("w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        log(f"another run.py is using {runs_dir}; not starting")
+        return 1
+
+    pending = []
+    n_skipped = 0
+    for run in runs:
+        run_dir = runs_dir / run.name
+        if (run_dir / "result.json").is_file():
+            check_existing(run, run_dir / "result.json", args)
+            n_skipped += 1
+            continue
+        if run_dir.exists():
+            log(f"removing incomplete {run.name} (no result.json), it will be redone")
+            shutil.rmtree(run_dir)
+        pending.append(run)
+    log(f"{len(runs)} runs: {n_skipped} done before, {len(pending)} to run, {args.jobs} at a time, into {runs_dir}")
+
+    def stop(signum: int, frame: Any) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
+    running: list[Running] = []
+    n_done = n_failed = 0
+    total = len(pending)
+    start = last_heartbeat = time.time()
+    try:
+        while pending or running:
+            while pending and len(running) < args.jobs:
+                run = pending.pop(0)
+                running.append(launch(run, runs_dir / run.name, args))
+                log(f"start {run.name} ({n_done + n_failed + len(running)}/{total})")
+            time.sleep(0.2)
+            for item in [item for item in running if item.process.poll() is not None]:
+                running.remove(item)
+                if finish(item, args) is None:
+                    n_failed += 1
+                else:
+                    n_done += 1
+            if running and time.time() - last_heartbeat >= args.heartbeat:
+                last_heartbeat = time.time()
+                for item in running:
+                    log(f"running {item.run.name}: {time.time() - item.start:.0f} s, {last_eval_step(item.run_dir)}")
+    finally:
+        for item in running:  # interrupted: stop the runs; their folders have no result.json and will be redone
+            item.process.terminate()
+        for item in running:
+            try:
+                item.process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                item.process.kill()
+            log(f"stopped {item.run.name} (incomplete, will be redone)")
+    log(f"finished: {n_done} done, {n_failed} failed, {n_skipped} skipped, {time.time() - start:.0f} s")
+    return 1 if n_failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
