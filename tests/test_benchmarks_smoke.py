@@ -1,0 +1,134 @@
+"""Smoke test of the benchmark scripts: benchmarks/run.py on a tiny grid, resume behaviour, benchmarks/analyze.py."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV_ID = "Pendulum-v1"
+# 1500 steps of Pendulum-v1 (three evaluations of 2 episodes), with small batches: QProp and TRPO 256 steps per env
+# (TRPO's YAML has 2 envs), PPO 128 (4 envs); QProp trains its critic from the first batch on. The variants replace
+# the plain QProp run: qprop-none (no control variate) and qprop-conservative (QProp's default).
+RUN_ARGS = [
+    "--algos", "qprop", "ppo", "trpo",
+    "--envs", ENV_ID,
+    "--seeds", "0",
+    "--steps", "1500",
+    "--eval-freq", "500",
+    "--eval-episodes", "2",
+    "--jobs", "2",
+    "--variants", "none=eta_mode:'none'", "conservative=eta_mode:'conservative'",
+    "--hyperparams", "qprop/n_steps:256", "qprop/learning_starts:256", "ppo/n_steps:128", "trpo/n_steps:256",
+]  # fmt: skip
+NAMES = [f"{method}_{ENV_ID}_s0" for method in ("qprop-none", "qprop-conservative", "ppo", "trpo")]
+
+
+def run_script(script: str, *args: str) -> subprocess.CompletedProcess:
+    """Run a benchmarks/ script single-threaded, failing the test with its output if it fails."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    process = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / script), *args], capture_output=True, text=True, env=env, cwd=ROOT
+    )
+    assert process.returncode == 0, f"{script} failed:\n{process.stdout}\n{process.stderr}"
+    return process
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The results folder of the tiny grid, run once for the module."""
+    folder = tmp_path_factory.mktemp("bench") / "results"
+    run_script("run.py", *RUN_ARGS, "--results", str(folder))
+    return folder
+
+
+def test_result_files(results: Path) -> None:
+    runs = sorted(path.name for path in (results / "runs").iterdir() if path.is_dir())
+    assert runs == sorted(NAMES)
+    for name in NAMES:
+        run_dir = results / "runs" / name
+        assert (run_dir / "stdout.log").is_file()
+        assert (run_dir / "stderr.log").is_file()
+        result = json.loads((run_dir / "result.json").read_text())
+        algo, variant = [*name.split("_")[0].split("-", 1), None][:2]
+        assert (result["name"], result["algo"], result["variant"], result["env"], result["seed"]) == (
+            name,
+            algo,
+            variant,
+            ENV_ID,
+            0,
+        )
+        assert (result["steps"], result["eval_freq"], result["eval_episodes"]) == (1500, 500, 2)
+        assert result["trained_timesteps"] >= 1500
+        assert result["eval"]["timesteps"] == [500, 1000, 1500]
+        assert len(result["eval"]["mean_returns"]) == 3
+        assert all(len(episodes) == 2 for episodes in result["eval"]["returns"])
+        assert result["eval"]["mean_returns"][0] == pytest.approx(sum(result["eval"]["returns"][0]) / 2)
+        episodes = result["train_episodes"]
+        n_episodes = len(episodes["returns"])
+        assert n_episodes >= 1
+        assert episodes["episodes"] == list(range(1, n_episodes + 1))
+        assert episodes["timesteps"] == sorted(episodes["timesteps"])
+        assert all(length == 200 for length in episodes["lengths"])  # Pendulum-v1 always truncates at 200
+        # Lockstep sub-envs: an episode ends at n_envs times its sub-env's step count.
+        assert episodes["timesteps"][0] == 200 * result["n_envs"]
+        assert result["n_envs"] == {"qprop": 1, "ppo": 4, "trpo": 2}[algo]
+        assert result["wall_time_s"] > 0
+        assert f"--algo {algo} --env {ENV_ID} -n 1500 --seed 0" in result["command"]
+        assert "benchmarks/run.py" in result["runner_command"]
+        for package in ("python", "torch", "stable-baselines3", "sb3-contrib", "rl-zoo3", "gymnasium", "mujoco", "sb3-qprop"):
+            assert result["versions"][package]
+        assert {"platform", "cpu_model", "cpu_count"} <= set(result["machine"])
+    qprop_none = json.loads((results / "runs" / NAMES[0] / "result.json").read_text())
+    assert qprop_none["hyperparams"]["eta_mode"] == "none"
+    assert qprop_none["hyperparams"]["n_steps"] == 256
+
+
+def test_analyze(results: Path, tmp_path: Path) -> None:
+    out = tmp_path / "docs"
+    run_script("analyze.py", "--results", str(results), "--out", str(out), "--threshold", f"{ENV_ID}=-100000")
+    for name in (f"curves_{ENV_ID}.png", f"ablation_{ENV_ID}.png", "table.md", "results.md", "summary.csv"):
+        assert (out / name).stat().st_size > 0, name
+    table = (out / "table.md").read_text()
+    assert "| Env | Threshold | Method |" in table
+    assert "Seeds: 0" in table and "1,500 env steps" in table and "benchmarks/run.py" in table
+    # Any return crosses the threshold -100000: at the first eval (500 steps).
+    # Training episodes completed by then: 2 of QProp's one env (200 steps each), none of PPO's 4 envs yet (800 steps).
+    assert f"| {ENV_ID} | -100000 | qprop-none | 1 |" in table
+    assert f"| {ENV_ID} | -100000 | ppo | 1 |" in table
+    assert "| 500 | 2 | 1/1 |" in table and "| 500 | 0 | 1/1 |" in table
+    assert f"![{ENV_ID}: learning curves](curves_{ENV_ID}.png)" in (out / "results.md").read_text()
+    with (out / "summary.csv").open() as file:
+        rows = {row["method"]: row for row in csv.DictReader(file)}
+    assert set(rows) == {"qprop-none", "qprop-conservative", "ppo", "trpo"}
+    assert float(rows["ppo"]["steps_to_threshold_mean"]) == 500
+    assert float(rows["qprop-none"]["episodes_to_threshold_mean"]) == 2
+    # With the default threshold (-200) nothing crosses in 1500 steps.
+    run_script("analyze.py", "--results", str(results), "--out", str(out))
+    assert "not reached" in (out / "table.md").read_text()
+
+
+def test_resume(results: Path) -> None:
+    runs = results / "runs"
+    before = {name: (runs / name / "result.json").read_bytes() for name in NAMES}
+    # Everything done: nothing reruns.
+    process = run_script("run.py", *RUN_ARGS, "--results", str(results))
+    assert "4 done before, 0 to run" in process.stdout
+    assert {name: (runs / name / "result.json").read_bytes() for name in NAMES} == before
+    # An interrupted run (a folder without result.json) is deleted and redone; the others are kept as they are.
+    redo = runs / f"trpo_{ENV_ID}_s0"
+    (redo / "result.json").unlink()
+    (redo / "partial.txt").write_text("left by an interrupted run")
+    process = run_script("run.py", *RUN_ARGS, "--results", str(results))
+    assert "3 done before, 1 to run" in process.stdout
+    assert f"removing incomplete trpo_{ENV_ID}_s0" in process.stdout
+    assert not (redo / "partial.txt").exists()
+    redone = json.loads((redo / "result.json").read_text())
+    assert redone["eval"]["timesteps"] == [500, 1000, 1500]
+    assert {name: (runs / name / "result.json").read_bytes() for name in NAMES if name != redo.name} == {
+        name: data for name, data in before.items() if name != redo.name
+    }
