@@ -15,7 +15,8 @@ Reads every ``RESULTS/runs/*/result.json`` (finished runs only: run.py writes it
 
 A seed crosses the threshold at its first evaluation whose mean return is >= the threshold; its episodes to threshold
 are the training episodes (from the training env's Monitor) completed by that evaluation's step. Standard
-deviations are sample standard deviations (ddof=1) over seeds; with a single seed only the mean is shown.
+deviations are sample standard deviations (ddof=1) over seeds; with a single seed only the mean is shown. Only
+evaluations within a run's step budget count (a run may train a little past it to finish its last batch).
 
 Example::
 
@@ -104,13 +105,22 @@ def std(values: Sequence[float]) -> float:
     return float(np.std(values, ddof=1)) if len(values) > 1 else (0.0 if len(values) == 1 else float("nan"))
 
 
+def eval_curve(result: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """
+    :return: a run's eval timesteps and mean eval returns within its step budget (runs may train past ``steps`` to
+        finish their last batch, by a different amount per algorithm, so evals after it are left out)
+    """
+    timesteps = np.asarray(result["eval"]["timesteps"], dtype=np.int64)
+    keep = timesteps <= result["steps"]
+    return timesteps[keep], np.asarray(result["eval"]["mean_returns"], dtype=float)[keep]
+
+
 def seed_stats(result: dict[str, Any], threshold: float | None) -> dict[str, Any]:
     """
     :return: one run's max eval return, final return, and the steps and training episodes at which it first crossed
         ``threshold`` (None if it did not)
     """
-    timesteps = np.asarray(result["eval"]["timesteps"])
-    returns = np.asarray(result["eval"]["mean_returns"])
+    timesteps, returns = eval_curve(result)
     stats: dict[str, Any] = {
         "max_return": float(returns.max()) if len(returns) else float("nan"),
         "final_return": float(returns[-N_FINAL_EVALS:].mean()) if len(returns) else float("nan"),
@@ -203,16 +213,17 @@ def aligned_curves(runs: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
     :return: the eval timesteps common to all runs and the runs' mean eval returns there, shape (n_runs, n_evals)
         (linear interpolation onto the first run's timesteps, up to the shortest run, if the runs share none)
     """
-    common = sorted(set.intersection(*(set(run["eval"]["timesteps"]) for run in runs)))
+    evals = [eval_curve(run) for run in runs]
+    common = sorted(set.intersection(*(set(steps.tolist()) for steps, _ in evals)))
     if common:
         curves = []
-        for run in runs:
-            index = {step: i for i, step in enumerate(run["eval"]["timesteps"])}
-            curves.append([run["eval"]["mean_returns"][index[step]] for step in common])
+        for steps, returns in evals:
+            index = {step: i for i, step in enumerate(steps.tolist())}
+            curves.append([returns[index[step]] for step in common])
         return np.asarray(common), np.asarray(curves)
-    end = min(run["eval"]["timesteps"][-1] for run in runs)
-    grid = np.asarray([step for step in runs[0]["eval"]["timesteps"] if step <= end])
-    curves = [np.interp(grid, run["eval"]["timesteps"], run["eval"]["mean_returns"]) for run in runs]
+    end = min(steps[-1] for steps, _ in evals)
+    grid = evals[0][0][evals[0][0] <= end]
+    curves = [np.interp(grid, steps, returns) for steps, returns in evals]
     return grid, np.asarray(curves)
 
 
@@ -292,7 +303,8 @@ def header(results: list[dict[str, Any]], band: str, overrides: dict[str, float]
         + ", ".join(f"{f:,}" for f in sorted({r["eval_freq"] for r in results}))
         + " env steps, "
         + ", ".join(str(e) for e in sorted({r["eval_episodes"] for r in results}))
-        + " deterministic episodes on a separate eval env (rl-zoo3's EvalCallback; returns of the unnormalized reward)",
+        + " deterministic episodes on a separate eval env (rl-zoo3's EvalCallback; returns of the unnormalized reward); "
+        "evals after the budget (runs finish their last batch) are left out",
         f"- Curves: mean across seeds, band {'±1 sample std' if band == 'std' else 'min-max'} across seeds",
         "- Max average return: each seed's best eval (mean over its episodes), then mean ± sample std over seeds; "
         f"final return: mean of each seed's last {N_FINAL_EVALS} evals, then mean ± std over seeds",
