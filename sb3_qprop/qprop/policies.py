@@ -100,6 +100,9 @@ class QPropPolicy(ActorCriticPolicy):
         self.qf_net_arch = [100, 100] if qf_net_arch is None else list(qf_net_arch)
         self.qf_activation_fn = qf_activation_fn
         self.qf_action_layer = qf_action_layer
+        if kwargs.get("optimizer_class", th.optim.Adam) is th.optim.Adam and kwargs.get("optimizer_kwargs") is None:
+            # SB3's default (eps=1e-5), with the fused kernel: the value function takes many small Adam steps.
+            kwargs["optimizer_kwargs"] = {"eps": 1e-5, "fused": True}
         super().__init__(observation_space, action_space, lr_schedule, net_arch, activation_fn, *args, **kwargs)
 
     def _build(self, lr_schedule: Schedule) -> None:

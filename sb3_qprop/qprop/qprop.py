@@ -26,6 +26,7 @@ from sb3_qprop.common.control_variate import (
     learning_signal,
     taylor_advantage,
 )
+from sb3_qprop.common.fast_critic import FusedCriticTrainer, supports_fused_update
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
 SelfQProp = TypeVar("SelfQProp", bound="QProp")
@@ -91,6 +92,9 @@ class QProp(OnPolicyAlgorithm):
         control variate is off (rllab's ``min_pool_size``)
     :param tau: Polyak coefficient of the critic target, target <- (1 - tau) target + tau Q_w (paper: 0.001,
         written there as 0.999 for the kept fraction)
+    :param fused_critic: Train the critic through ``FusedCriticTrainer`` (hand-written backward pass, flat Adam), which
+        computes the same updates as the autograd path several times faster; it applies to the default ReLU critic
+        with Adam, other critics use autograd
     :param replay_buffer_class: Replay buffer class (``ReplayBuffer`` or a subclass)
     :param replay_buffer_kwargs: Keyword arguments for the replay buffer
     :param rollout_buffer_class: Rollout buffer class to use. If ``None``, it will be automatically selected.
@@ -135,6 +139,7 @@ class QProp(OnPolicyAlgorithm):
         buffer_size: int = 1_000_000,
         learning_starts: int = 10_000,
         tau: float = 0.001,
+        fused_critic: bool = True,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         rollout_buffer_class: type[RolloutBuffer] | None = None,
@@ -215,6 +220,7 @@ class QProp(OnPolicyAlgorithm):
         self.buffer_size = buffer_size
         self.learning_starts = learning_starts
         self.tau = tau
+        self.fused_critic = fused_critic
         self.replay_buffer_class = replay_buffer_class
         self.replay_buffer_kwargs = replay_buffer_kwargs or {}
         self.replay_buffer = None
@@ -368,15 +374,18 @@ class QProp(OnPolicyAlgorithm):
 
         The policy does not change during critic training, so all minibatches of a chunk are drawn in one
         ``ReplayBuffer.sample`` call (i.i.d. with replacement, as separate calls would be) and the target
-        actions mu_theta(s') are computed in one forward pass.
+        actions mu_theta(s') are computed in one forward pass. With ``fused_critic`` (and a ReLU critic with
+        plain Adam) the steps run through :class:`FusedCriticTrainer`, which computes the same updates faster.
 
-        :return: mean critic loss and mean Q over the steps
+        :return: mean critic loss over the steps, and mean Q_w(s, a) over the last chunk after training
         """
         assert self.replay_buffer is not None
         qf, qf_target = self.policy.qf, self.policy.qf_target
-        qf_params = list(qf.parameters())
-        qf_target_params = list(qf_target.parameters())
-        losses, q_means = [], []
+        trainer = None
+        if self.fused_critic and supports_fused_update(qf, self.qf_optimizer):
+            trainer = FusedCriticTrainer(qf, qf_target, self.qf_optimizer, self.gamma, self.tau)
+        qf_params, qf_target_params = list(qf.parameters()), list(qf_target.parameters())
+        losses, td_errors = [], []
         # Bound the memory of one chunk to about 64k transitions.
         chunk_steps = max(1, 65_536 // self.qf_batch_size)
         remaining = gradient_steps
@@ -384,34 +393,35 @@ class QProp(OnPolicyAlgorithm):
             steps = min(remaining, chunk_steps)
             remaining -= steps
             data = self.replay_buffer.sample(steps * self.qf_batch_size, env=self._vec_normalize_env)
+            observations, next_observations = data.observations.float(), data.next_observations.float()
+            actions, rewards, dones = data.actions.float(), data.rewards.float(), data.dones.float()
             with th.no_grad():
-                next_mean_actions = self.policy.mean_actions(data.next_observations)
-            rewards, dones = data.rewards.flatten(), data.dones.flatten()
+                next_mean_actions = self.policy.mean_actions(next_observations)
+                not_done_discounts = self.gamma * (1.0 - dones)
             for step in range(steps):
                 batch = slice(step * self.qf_batch_size, (step + 1) * self.qf_batch_size)
-                loss, q_values = critic_update(
-                    qf,
-                    qf_target,
-                    self.qf_optimizer,
-                    data.observations[batch],
-                    data.actions[batch],
-                    rewards[batch],
-                    data.next_observations[batch],
-                    next_mean_actions[batch],
-                    dones[batch],
-                    self.gamma,
-                )
-                # Polyak update in place, one fused call: target <- target + tau (online - target)
-                th._foreach_lerp_(qf_target_params, qf_params, self.tau)
-                losses.append(loss)
-                q_means.append(q_values.mean())
+                minibatch = (observations[batch], actions[batch], rewards[batch], next_observations[batch])
+                if trainer is not None:
+                    td_errors.append(trainer(*minibatch, next_mean_actions[batch], not_done_discounts[batch]))
+                else:
+                    loss = critic_update(
+                        qf, qf_target, self.qf_optimizer, *minibatch, next_mean_actions[batch], dones[batch], self.gamma
+                    )
+                    # Polyak update in place, one fused call: target <- target + tau (online - target)
+                    th._foreach_lerp_(qf_target_params, qf_params, self.tau)
+                    losses.append(loss)
+        if trainer is not None:
+            trainer.write_back()
         self._n_qf_updates += gradient_steps
-        mean_loss = th.stack(losses).mean().item()
+        # the MSE of every step, averaged (equal minibatch sizes)
+        mean_loss = (th.cat(td_errors).square().mean() if td_errors else th.stack(losses).mean()).item()
         if not np.isfinite(mean_loss):
             raise ValueError(
                 "The critic loss is not finite: Q_w diverged. Lower qf_learning_rate, or normalise the rewards (VecNormalize)."
             )
-        return mean_loss, th.stack(q_means).mean().item()
+        with th.no_grad():
+            q_mean = qf(observations[:1024], actions[:1024]).mean().item()
+        return mean_loss, q_mean
 
     # ------------------------------------------------------------------ policy step (Eq. 9)
 
@@ -659,20 +669,20 @@ def critic_update(
     next_mean_actions: th.Tensor,
     dones: th.Tensor,
     gamma: float,
-) -> tuple[th.Tensor, th.Tensor]:
+) -> th.Tensor:
     """
-    One gradient step of Eq. 13 on a minibatch: y = r + gamma (1 - done) Q_target(s', mu(s')), loss = MSE(Q_w(s, a), y).
+    One autograd gradient step of Eq. 13 on a minibatch: y = r + gamma (1 - done) Q_target(s', mu(s')),
+    loss = MSE(Q_w(s, a), y), then ``optimizer.step()``. Rewards and dones have shape (batch, 1).
 
-    :return: the loss and Q_w(s, a), detached
+    :return: the loss, detached
     """
     with th.no_grad():
-        target_q = rewards + gamma * (1.0 - dones) * qf_target(next_observations, next_mean_actions)
-    q_values = qf(observations, actions)
-    loss = F.mse_loss(q_values, target_q)
+        target_q = rewards.flatten() + gamma * (1.0 - dones.flatten()) * qf_target(next_observations, next_mean_actions)
+    loss = F.mse_loss(qf(observations, actions), target_q)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
-    return loss.detach(), q_values.detach()
+    return loss.detach()
 
 
 def _set_flat_params(params: list[nn.Parameter], flat: th.Tensor) -> None:

@@ -1,0 +1,190 @@
+"""
+A fast path for the critic update of Eq. 13 on small ReLU MLPs.
+
+At the paper's sizes (a 100-100 critic, minibatches of 64) one update is a few dozen tiny kernels, so its time goes
+into per-operation framework overhead: autograd's graph, and above all the Python of ``torch.optim.Adam.step``.
+:class:`FusedCriticTrainer` computes the same update as :func:`sb3_qprop.qprop.qprop.critic_update` followed by the
+Polyak step (same forward pass, same gradients, Adam's formula, same target update) with:
+
+- a hand-written backward pass through the MLP (``threshold_backward`` for the ReLUs, ``out=`` into buffers);
+- all parameters, gradients, Adam moments and target parameters kept as flat vectors with per-layer views, so that
+  Adam and the Polyak update are a handful of kernels on one vector each instead of a loop over tensors.
+
+The flat copies are made when a trainer is created and written back to the modules and to the optimizer's state by
+:meth:`FusedCriticTrainer.write_back`, so save/load, the analytic term and the autograd path see ordinary tensors.
+``tests/test_fast_critic.py`` checks the result against the autograd update with ``torch.optim.Adam``.
+"""
+
+import math
+
+import torch as th
+from torch import nn
+
+from sb3_qprop.qprop.policies import QNetwork
+
+
+def _linear_layers(qf: QNetwork) -> list[nn.Linear]:
+    return [module for module in [*qf.obs_net, *qf.joint_net] if isinstance(module, nn.Linear)]
+
+
+def supports_fused_update(qf: nn.Module, optimizer: th.optim.Optimizer) -> bool:
+    """
+    :return: whether the fused trainer handles this critic and optimizer: a :class:`QNetwork` of Linear + ReLU layers
+        and a plain ``torch.optim.Adam`` (one parameter group, no weight decay, amsgrad or maximize)
+    """
+    if not isinstance(qf, QNetwork):
+        return False
+    activations = [module for module in [*qf.obs_net, *qf.joint_net] if not isinstance(module, nn.Linear)]
+    if not all(type(module) is nn.ReLU for module in activations):
+        return False
+    if type(optimizer) is not th.optim.Adam or len(optimizer.param_groups) != 1:
+        return False
+    group = optimizer.param_groups[0]
+    return (
+        group["weight_decay"] == 0
+        and not group["amsgrad"]
+        and not group["maximize"]
+        and not isinstance(group["lr"], th.Tensor)
+        and len(group["params"]) == len(list(qf.parameters()))
+    )
+
+
+class _FlatLayers:
+    """A flat copy of the weights and biases of a list of Linear layers, with (weight.T, bias) views per layer."""
+
+    def __init__(self, tensors: list[th.Tensor]):
+        self.flat = th.cat([tensor.detach().reshape(-1) for tensor in tensors])
+        self.views = self.unflatten(self.flat, tensors)
+
+    @staticmethod
+    def unflatten(flat: th.Tensor, like: list[th.Tensor]) -> list[th.Tensor]:
+        views, start = [], 0
+        for tensor in like:
+            views.append(flat[start : start + tensor.numel()].view_as(tensor))
+            start += tensor.numel()
+        return views
+
+    def write_back(self, tensors: list[th.Tensor]) -> None:
+        with th.no_grad():
+            for tensor, view in zip(tensors, self.views, strict=True):
+                tensor.copy_(view)
+
+
+class FusedCriticTrainer:
+    """
+    Critic steps of Eq. 13: y = r + gamma (1 - done) Q_target(s', mu(s')), loss = MSE(Q_w(s, a), y), an Adam step,
+    then target <- target + tau (online - target), without autograd and with flat buffers.
+
+    Create one per round of critic training, call it once per minibatch, then :meth:`write_back`.
+
+    :param qf: the critic (see :func:`supports_fused_update`)
+    :param qf_target: its target network (same architecture)
+    :param optimizer: the critic's ``torch.optim.Adam``; its hyperparameters and state are used and updated
+    :param gamma: discount factor
+    :param tau: Polyak coefficient
+    """
+
+    def __init__(self, qf: QNetwork, qf_target: QNetwork, optimizer: th.optim.Optimizer, gamma: float, tau: float):
+        assert supports_fused_update(qf, optimizer), "FusedCriticTrainer needs a ReLU QNetwork and a plain Adam"
+        self.qf, self.qf_target, self.optimizer = qf, qf_target, optimizer
+        self.gamma, self.tau = gamma, tau
+        self.action_layer = len(qf.obs_net) // 2
+        self.params = [tensor for layer in _linear_layers(qf) for tensor in (layer.weight, layer.bias)]
+        self.target_params = [tensor for layer in _linear_layers(qf_target) for tensor in (layer.weight, layer.bias)]
+        self.online = _FlatLayers(self.params)
+        self.target = _FlatLayers(self.target_params)
+        self.grad_flat = th.zeros_like(self.online.flat)
+        self.grads = _FlatLayers.unflatten(self.grad_flat, self.params)
+        # Adam state: the optimizer's, flattened (zeros before its first step)
+        state = [optimizer.state.get(param, {}) for param in self.params]
+        if all("exp_avg" in s for s in state):
+            self.exp_avg = th.cat([s["exp_avg"].reshape(-1) for s in state])
+            self.exp_avg_sq = th.cat([s["exp_avg_sq"].reshape(-1) for s in state])
+            self.step_count = int(float(state[0]["step"]))
+        else:
+            self.exp_avg, self.exp_avg_sq = th.zeros_like(self.online.flat), th.zeros_like(self.online.flat)
+            self.step_count = 0
+        self.denominator = th.empty_like(self.online.flat)
+        self.n_layers = len(self.params) // 2
+
+    def _forward(self, views: list[th.Tensor], obs: th.Tensor, actions: th.Tensor, keep: bool):
+        """:return: Q values (batch, 1), and if ``keep`` the input and pre-activation of every layer"""
+        inputs, pre_activations = [], []
+        hidden = obs
+        for index in range(self.n_layers):
+            if index == self.action_layer:
+                hidden = th.cat([hidden, actions], dim=1)
+            weight, bias = views[2 * index], views[2 * index + 1]
+            z = th.addmm(bias, hidden, weight.t())
+            if keep:
+                inputs.append(hidden)
+                pre_activations.append(z)
+            hidden = z if index == self.n_layers - 1 else th.relu(z)
+        return hidden, inputs, pre_activations
+
+    @th.no_grad()
+    def __call__(
+        self,
+        observations: th.Tensor,
+        actions: th.Tensor,
+        rewards: th.Tensor,
+        next_observations: th.Tensor,
+        next_mean_actions: th.Tensor,
+        not_done_discounts: th.Tensor,
+    ) -> th.Tensor:
+        """
+        One critic step on a minibatch.
+
+        :param rewards: shape (batch, 1)
+        :param not_done_discounts: gamma * (1 - done), shape (batch, 1)
+        :return: the TD errors Q_w(s, a) - y before the step, shape (batch, 1)
+        """
+        target_q, _, _ = self._forward(self.target.views, next_observations, next_mean_actions, keep=False)
+        target = th.addcmul(rewards, not_done_discounts, target_q)
+        q_values, inputs, pre_activations = self._forward(self.online.views, observations, actions, keep=True)
+        error = q_values - target
+
+        # Backward pass of the MSE through the ReLU MLP, straight into the flat gradient.
+        grad_z = error * (2.0 / error.shape[0])
+        for index in range(self.n_layers - 1, -1, -1):
+            weight = self.online.views[2 * index]
+            th.mm(grad_z.t(), inputs[index], out=self.grads[2 * index])
+            th.sum(grad_z, dim=0, out=self.grads[2 * index + 1])
+            if index == 0:
+                break
+            grad_input = grad_z @ weight
+            if index == self.action_layer:
+                grad_input = grad_input[:, : grad_input.shape[1] - actions.shape[1]]
+            grad_z = th.ops.aten.threshold_backward(grad_input, pre_activations[index - 1], 0)
+
+        self._adam_step()
+        # Polyak update: target <- target + tau (online - target)
+        self.target.flat.lerp_(self.online.flat, self.tau)
+        return error
+
+    def _adam_step(self) -> None:
+        """``torch.optim.Adam``'s update (no weight decay, amsgrad or maximize) on the flat vectors."""
+        group = self.optimizer.param_groups[0]
+        beta1, beta2 = group["betas"]
+        self.step_count += 1
+        self.exp_avg.lerp_(self.grad_flat, 1 - beta1)
+        self.exp_avg_sq.mul_(beta2).addcmul_(self.grad_flat, self.grad_flat, value=1 - beta2)
+        bias_correction1 = 1 - beta1**self.step_count
+        bias_correction2_sqrt = math.sqrt(1 - beta2**self.step_count)
+        th.sqrt(self.exp_avg_sq, out=self.denominator)
+        self.denominator.div_(bias_correction2_sqrt).add_(group["eps"])
+        self.online.flat.addcdiv_(self.exp_avg, self.denominator, value=-group["lr"] / bias_correction1)
+
+    def write_back(self) -> None:
+        """Copy parameters, target parameters, gradients and Adam state back into the modules and the optimizer."""
+        self.online.write_back(self.params)
+        self.target.write_back(self.target_params)
+        exp_avgs = _FlatLayers.unflatten(self.exp_avg, self.params)
+        exp_avg_sqs = _FlatLayers.unflatten(self.exp_avg_sq, self.params)
+        for param, grad, exp_avg, exp_avg_sq in zip(self.params, self.grads, exp_avgs, exp_avg_sqs, strict=True):
+            param.grad = grad.clone()
+            self.optimizer.state[param] = {
+                "step": th.tensor(float(self.step_count), dtype=th.float32),
+                "exp_avg": exp_avg.clone(),
+                "exp_avg_sq": exp_avg_sq.clone(),
+            }
