@@ -93,3 +93,19 @@ def test_variance_reduction_with_fitted_critic():
         variances[eta_mode] = sample_gradients(model, 100).var(axis=0).sum()
     assert variances["standard"] < 0.25 * variances["none"], variances
     assert variances["conservative"] < 0.75 * variances["none"], variances
+
+
+def test_estimators_on_the_same_batch():
+    model = _make_model("standard")
+    with pytest.raises(ValueError, match="previous call"):
+        model.estimate_policy_gradient(new_batch=False)
+    with pytest.raises(ValueError, match="eta_mode"):
+        model.estimate_policy_gradient("fully_adaptive")
+    plain = model.estimate_policy_gradient("none")
+    again = model.estimate_policy_gradient("none", new_batch=False)
+    # (RolloutBuffer.get shuffles the batch, so only the summation order differs)
+    assert all(th.allclose(plain[name], again[name], rtol=1e-5, atol=1e-7) for name in plain)
+    standard = model.estimate_policy_gradient("standard", new_batch=False)
+    assert not th.allclose(plain["action_net.weight"], standard["action_net.weight"])
+    fresh = model.estimate_policy_gradient("none")
+    assert not th.equal(plain["log_std"], fresh["log_std"])

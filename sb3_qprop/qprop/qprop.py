@@ -425,7 +425,7 @@ class QProp(OnPolicyAlgorithm):
 
     # ------------------------------------------------------------------ policy step (Eq. 9)
 
-    def _policy_batch(self, observations: th.Tensor, actions: th.Tensor, advantages: th.Tensor, use_control_variate: bool):
+    def _policy_batch(self, observations: th.Tensor, actions: th.Tensor, advantages: th.Tensor, eta_mode: str):
         """
         A_bar (Eq. 8) from the current critic, eta (Section 3.2) and the learning signal l with the analytic scale c.
 
@@ -433,7 +433,6 @@ class QProp(OnPolicyAlgorithm):
         """
         with th.no_grad():
             mean_actions = self.policy.mean_actions(observations)
-        eta_mode = self.eta_mode if use_control_variate else "none"
         if eta_mode == "none":
             taylor_adv = th.zeros_like(advantages)
         else:
@@ -538,7 +537,8 @@ class QProp(OnPolicyAlgorithm):
         rollout_data = next(self.rollout_buffer.get(batch_size=None))
         observations, actions = rollout_data.observations, rollout_data.actions
         advantages = rollout_data.advantages
-        eta, signal, scale, taylor_adv = self._policy_batch(observations, actions, advantages, self._use_control_variate())
+        eta_mode = self.eta_mode if self._use_control_variate() else "none"
+        eta, signal, scale, taylor_adv = self._policy_batch(observations, actions, advantages, eta_mode)
         surrogate = _Surrogate(self, observations, actions, rollout_data.old_log_prob, signal, eta, scale)
         actor_params = [param for _, param in self.policy.actor_named_parameters()]
         with th.no_grad():
@@ -574,19 +574,30 @@ class QProp(OnPolicyAlgorithm):
         self.logger.record("train/n_qf_updates", self._n_qf_updates, exclude="tensorboard")
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
-    def estimate_policy_gradient(self) -> dict[str, th.Tensor]:
+    def estimate_policy_gradient(self, eta_mode: str | None = None, new_batch: bool = True) -> dict[str, th.Tensor]:
         """
         Collect one fresh on-policy batch (``n_steps`` per env) with the current policy and return the Q-Prop
         gradient estimate (ascent direction) of the surrogate at the current parameters, using the current
-        critic and value function (whatever their training), with this model's ``eta_mode``,
-        ``normalize_advantage`` and ``analytic_scaling``.
+        critic and value function (whatever their training), with this model's ``normalize_advantage`` and
+        ``analytic_scaling``.
 
         Nothing is trained and no parameter changes; the batch is not added to the replay buffer, callbacks
         are not called, ``num_timesteps`` is restored and VecNormalize statistics are frozen meanwhile.
         Only the environments advance.
 
+        :param eta_mode: the estimator (``"standard"``, ``"conservative"``, ``"aggressive"`` or ``"none"``);
+            default: the model's ``eta_mode``
+        :param new_batch: collect a fresh batch; ``False`` reuses the batch of the previous call, so that several
+            estimators can be compared on the same data
         :return: gradient per actor parameter, keyed by the names of ``model.policy.named_parameters()``
         """
+        eta_mode = self.eta_mode if eta_mode is None else eta_mode
+        if eta_mode not in ETA_MODES:
+            raise ValueError(f"Unknown eta_mode {eta_mode!r}, expected one of {ETA_MODES}")
+        if not new_batch:
+            if not self.rollout_buffer.full:
+                raise ValueError("new_batch=False needs a batch from a previous call (or training iteration)")
+            return self._batch_policy_gradient(eta_mode)
         if self.env is None:
             raise ValueError("estimate_policy_gradient needs an environment: pass env to the model or call set_env()")
         if self.ep_info_buffer is None or self.ep_success_buffer is None:
@@ -609,10 +620,13 @@ class QProp(OnPolicyAlgorithm):
             self.num_timesteps = num_timesteps
             if self._vec_normalize_env is not None:
                 self._vec_normalize_env.training = normalize_training  # type: ignore[assignment]
+        return self._batch_policy_gradient(eta_mode)
 
+    def _batch_policy_gradient(self, eta_mode: str) -> dict[str, th.Tensor]:
+        """:return: the gradient of the surrogate at the current parameters on the batch in the rollout buffer"""
         rollout_data = next(self.rollout_buffer.get(batch_size=None))
         eta, signal, scale, _ = self._policy_batch(
-            rollout_data.observations, rollout_data.actions, rollout_data.advantages, self.eta_mode != "none"
+            rollout_data.observations, rollout_data.actions, rollout_data.advantages, eta_mode
         )
         named_params = self.policy.actor_named_parameters()
         objective, _ = self._surrogate(
