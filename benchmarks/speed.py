@@ -50,39 +50,54 @@ def bench_critic(env_id: str, updates: int, rounds: int, batch_size: int) -> dic
     model.qf_updates_ratio = 0.0  # fill the replay buffer without training the critic
     model.learn(4000)
     baseline_optimizer = th.optim.Adam(model.policy.qf.parameters(), lr=model.qf_learning_rate)  # SB3's default Adam
-    rates: dict[str, list[float]] = {"sb3_style": [], "qprop": []}
-    model._train_critic(50)  # warm up both paths
-    for _ in range(50):
-        sb3_style_critic_update(model, baseline_optimizer)
-    for _ in range(rounds):
-        start = time.perf_counter()
-        for _ in range(updates):
-            sb3_style_critic_update(model, baseline_optimizer)
-        rates["sb3_style"].append(updates / (time.perf_counter() - start))
-        start = time.perf_counter()
+    rates: dict[str, list[float]] = {"sb3_style": [], "qprop_autograd": [], "qprop": []}
+
+    def qprop_critic(fused: bool) -> None:
+        model.fused_critic = fused
         model._train_critic(updates)
-        rates["qprop"].append(updates / (time.perf_counter() - start))
-    ratios = [q / b for q, b in zip(rates["qprop"], rates["sb3_style"], strict=True)]
+
+    paths = {
+        "sb3_style": lambda: [sb3_style_critic_update(model, baseline_optimizer) for _ in range(updates)],
+        "qprop_autograd": lambda: qprop_critic(fused=False),
+        "qprop": lambda: qprop_critic(fused=True),
+    }
+    for _ in range(rounds + 1):  # the first round warms up
+        for name, path in paths.items():
+            start = time.perf_counter()
+            path()
+            rates[name].append(updates / (time.perf_counter() - start))
+    rates = {name: values[1:] for name, values in rates.items()}
     return {
         "updates_per_round": updates,
         "batch_size": batch_size,
         "qf_net_arch": model.policy.qf_net_arch,
         "updates_per_s": {k: statistics.median(v) for k, v in rates.items()},
-        "ratio_qprop_over_sb3_style": statistics.median(ratios),
-        "ratios": ratios,
+        "ratio_over_sb3_style": {
+            name: statistics.median([r / b for r, b in zip(rates[name], rates["sb3_style"], strict=True)])
+            for name in ("qprop_autograd", "qprop")
+        },
+        "rates": rates,
     }
 
 
 def make_algo(name: str, env_id: str, n_steps: int, qf_updates_ratio: float):
-    if name == "qprop":
-        return QProp("MlpPolicy", env_id, n_steps=n_steps, learning_starts=n_steps, qf_updates_ratio=qf_updates_ratio, seed=0)
+    if name.startswith("qprop"):
+        return QProp(
+            "MlpPolicy",
+            env_id,
+            n_steps=n_steps,
+            learning_starts=n_steps,
+            qf_updates_ratio=qf_updates_ratio,
+            fused_critic=name == "qprop",
+            seed=0,
+        )
     if name == "trpo":
         return TRPO("MlpPolicy", env_id, n_steps=n_steps, batch_size=n_steps // 8, seed=0)
     return PPO("MlpPolicy", env_id, n_steps=n_steps, batch_size=64, seed=0)
 
 
 def bench_env_steps(env_id: str, steps: int, rounds: int, n_steps: int, qf_updates_ratio: float) -> dict:
-    algos = ["trpo", "qprop", "ppo"]
+    algos = ["trpo", "qprop", "qprop_autograd", "ppo"]
     models = {name: make_algo(name, env_id, n_steps, qf_updates_ratio) for name in algos}
     for model in models.values():  # warm up (and fill QProp's replay buffer past learning_starts)
         model.learn(n_steps, reset_num_timesteps=False)
@@ -93,7 +108,8 @@ def bench_env_steps(env_id: str, steps: int, rounds: int, n_steps: int, qf_updat
             model.learn(steps, reset_num_timesteps=False)
             rates[name].append(steps / (time.perf_counter() - start))
     ratios = {
-        name: statistics.median([r / t for r, t in zip(rates[name], rates["trpo"], strict=True)]) for name in ("qprop", "ppo")
+        name: statistics.median([r / t for r, t in zip(rates[name], rates["trpo"], strict=True)])
+        for name in ("qprop", "qprop_autograd", "ppo")
     }
     return {
         "env": env_id,
@@ -134,6 +150,7 @@ def machine_info() -> dict:
 
 def to_markdown(result: dict, command: str) -> str:
     critic, env = result["critic"], result["env_steps"]
+    rate, ratio = critic["updates_per_s"], critic["ratio_over_sb3_style"]
     info = result["machine"]
     lines = [
         "# Speed benchmark",
@@ -148,8 +165,10 @@ def to_markdown(result: dict, command: str) -> str:
         "",
         "| critic update | updates/s | ratio |",
         "|---|---|---|",
-        f"| SB3-style (ReplayBuffer.sample, forward, MSE, Adam, polyak_update) | {critic['updates_per_s']['sb3_style']:.0f} | 1.00 |",
-        f"| QProp `_train_critic` | {critic['updates_per_s']['qprop']:.0f} | {critic['ratio_qprop_over_sb3_style']:.2f} |",
+        f"| SB3-style: ReplayBuffer.sample, forward, MSE, Adam, polyak_update | {rate['sb3_style']:.0f} | 1.00 |",
+        f"| QProp, `fused_critic=False`: chunked sampling, autograd, fused torch Adam, foreach lerp "
+        f"| {rate['qprop_autograd']:.0f} | {ratio['qprop_autograd']:.2f} |",
+        f"| QProp (default): chunked sampling, FusedCriticTrainer | {rate['qprop']:.0f} | {ratio['qprop']:.2f} |",
         "",
         f"## Environment steps per second ({env['env']}, n_steps={env['n_steps']}, n_envs=1)",
         "",
@@ -159,6 +178,8 @@ def to_markdown(result: dict, command: str) -> str:
         "|---|---|---|",
         f"| sb3-contrib TRPO | {env['steps_per_s']['trpo']:.0f} | 1.00 |",
         f"| QProp | {env['steps_per_s']['qprop']:.0f} | {env['ratio_over_trpo']['qprop']:.2f} |",
+        f"| QProp, `fused_critic=False` | {env['steps_per_s']['qprop_autograd']:.0f} "
+        f"| {env['ratio_over_trpo']['qprop_autograd']:.2f} |",
         f"| SB3 PPO | {env['steps_per_s']['ppo']:.0f} | {env['ratio_over_trpo']['ppo']:.2f} |",
         "",
     ]
