@@ -371,6 +371,7 @@ def plot(result: dict, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullLocator
 
     sizes = np.array(result["batch_sizes"], dtype=float)
     fig, (ax_var, ax_cos) = plt.subplots(1, 2, figsize=(11, 4.2))
@@ -391,8 +392,8 @@ def plot(result: dict, path: Path) -> None:
     ax_var.set_title("Total variance of the gradient estimate")
     ax_cos.set_title(f"Cosine to the {result['reference']['steps']}-step reference")
     for axis in (ax_var, ax_cos):
+        axis.xaxis.set_minor_locator(NullLocator())
         axis.set_xticks(sizes, [str(int(size)) for size in sizes])
-        axis.minorticks_off()
         axis.grid(alpha=0.3)
         axis.legend()
     fig.suptitle(f"{result['setup']['env']}: {result['setup']['model']}, {result['n_batches']} batches per B", fontsize=10)
