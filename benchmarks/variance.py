@@ -20,9 +20,11 @@ deep policy gradients") and Tucker et al. (2018, "The mirage of action-dependent
    ``new_batch=True``, then ``new_batch=False``), each flattened to one vector.
 
 Reported per (B, estimator): the total variance (trace of the covariance across batches: the sum over actor parameters
-of the per-coordinate variance, ddof=1), its ratio to the ``none`` estimator's at the same B, the cosine similarity of
-each batch estimate to the reference (mean and std over batches), the cosine of the mean estimate to the reference,
-the mean norm of the estimates and the fraction of samples with eta != 0.
+of the per-coordinate variance, ddof=1), its ratio to the ``none`` estimator's at the same B with a 95% paired bootstrap
+CI over batches, the mean component along the reference direction (relative to ``none``: a smaller variance that comes
+with shorter estimates is partly shrinkage), the cosine similarity of each batch estimate to the reference (mean and
+std over batches) and its paired difference to that of ``none`` on the same batch (mean and standard error), the cosine
+of the mean estimate to the reference, the mean norm of the estimates and the fraction of samples with eta != 0.
 
 Advantage normalisation is switched off on the frozen model (``normalize_advantage=False``, unless
 ``--normalize-advantage``): with it each estimate is divided by a batch-dependent std whose size differs between the
@@ -194,18 +196,60 @@ def reference_gradient(model: QProp, total_steps: int, batch_steps: int, estimat
     }
 
 
-def summarize(estimates: dict[str, np.ndarray], fractions: dict[str, np.ndarray], reference: np.ndarray) -> dict:
+def bootstrap_variance_ratios(
+    estimates: dict[str, np.ndarray], n_resamples: int, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """
+    Paired bootstrap over batches: every resample draws the same batches (with replacement) for all estimators.
+
+    The total variance of a resample with counts w is (w . diag(G) - w^T G w / n) / (n - 1), with G the Gram matrix of
+    the centred estimates, so a resample costs O(n^2) instead of O(n * n_params).
+
+    :return: per estimator, the ratios of its total variance to that of ``none`` (one per resample with a variance)
+    """
+    n_batches = len(estimates["none"])
+    counts = rng.multinomial(n_batches, np.full(n_batches, 1 / n_batches), size=n_resamples).astype(np.float64)
+    variances = {}
+    for estimator, values in estimates.items():
+        centred = values - values.mean(axis=0)
+        gram = centred @ centred.T
+        quadratic = np.einsum("ri,ij,rj->r", counts, gram, counts)
+        variances[estimator] = (counts @ np.diag(gram) - quadratic / n_batches) / (n_batches - 1)
+    # Resamples that draw a single batch have no variance (up to rounding; likely only for very few batches): left out.
+    valid = variances["none"] > 1e-9 * variances["none"].max()
+    return {estimator: variance[valid] / variances["none"][valid] for estimator, variance in variances.items()}
+
+
+def summarize(
+    estimates: dict[str, np.ndarray],
+    fractions: dict[str, np.ndarray],
+    reference: np.ndarray,
+    n_resamples: int,
+    rng: np.random.Generator,
+) -> dict:
     """:return: per estimator, the statistics of one batch size"""
+    n_batches = len(estimates["none"])
     total_variance = {estimator: float(values.var(axis=0, ddof=1).sum()) for estimator, values in estimates.items()}
+    ratios = bootstrap_variance_ratios(estimates, n_resamples, rng)
+    direction = reference / np.linalg.norm(reference)
+    none_cosines = cosine(estimates["none"], reference)
+    none_along = estimates["none"] @ direction
     summary = {}
     for estimator, values in estimates.items():
         cosines = cosine(values, reference)
+        along = values @ direction  # component of each estimate along the reference direction
+        cosine_diff = cosines - none_cosines  # paired: same batches
         summary[estimator] = {
             "total_variance": total_variance[estimator],
             "variance_ratio_to_none": total_variance[estimator] / total_variance["none"],
+            "variance_ratio_ci95": [float(q) for q in np.quantile(ratios[estimator], [0.025, 0.975])],
             "cosine_mean": float(cosines.mean()),
             "cosine_std": float(cosines.std(ddof=1)),
+            "cosine_diff_to_none_mean": float(cosine_diff.mean()),
+            "cosine_diff_to_none_se": float(cosine_diff.std(ddof=1) / np.sqrt(n_batches)),
             "cosine_of_mean_estimate": float(cosine(values.mean(axis=0), reference)),
+            "along_reference_mean": float(along.mean()),
+            "along_reference_ratio_to_none": float(along.mean() / none_along.mean()),
             "mean_norm": float(np.linalg.norm(values, axis=1).mean()),
             "eta_active_fraction": float(fractions[estimator][:, 0].mean()),
             "eta_negative_fraction": float(fractions[estimator][:, 1].mean()),
@@ -263,6 +307,11 @@ def loglog_slope(batch_sizes: list[int], values: list[float]) -> float:
     return float(np.polyfit(np.log(batch_sizes), np.log(values), 1)[0])
 
 
+def sizes_text(sizes: list[int]) -> str:
+    """:return: the batch sizes as text, e.g. ``B = 1000, 2000``, or ``no B`` when there are none"""
+    return "B = " + ", ".join(map(str, sizes)) if sizes else "no B"
+
+
 def reading(result: dict) -> list[str]:
     """:return: a short reading of the results, derived from the numbers (so that it says what they say)"""
     sizes = result["batch_sizes"]
@@ -270,44 +319,52 @@ def reading(result: dict) -> list[str]:
     reference = result["reference"]
     lines = []
     for estimator in ESTIMATORS[1:]:
-        ratios = [by_size[str(size)][estimator]["variance_ratio_to_none"] for size in sizes]
-        cos_gain = [by_size[str(size)][estimator]["cosine_mean"] - by_size[str(size)]["none"]["cosine_mean"] for size in sizes]
-        verdict = (
-            "lower" if max(ratios) < 1 else "higher" if min(ratios) > 1 else "lower at some batch sizes, higher at others"
+        rows = [by_size[str(size)][estimator] for size in sizes]
+        below = [size for size, row in zip(sizes, rows, strict=True) if row["variance_ratio_ci95"][1] < 1]
+        above = [size for size, row in zip(sizes, rows, strict=True) if row["variance_ratio_ci95"][0] > 1]
+        worse = [
+            size
+            for size, row in zip(sizes, rows, strict=True)
+            if row["cosine_diff_to_none_mean"] < -2 * row["cosine_diff_to_none_se"]
+        ]
+        better = [
+            size
+            for size, row in zip(sizes, rows, strict=True)
+            if row["cosine_diff_to_none_mean"] > 2 * row["cosine_diff_to_none_se"]
+        ]
+        ratio_text = ", ".join(
+            f"{row['variance_ratio_to_none']:.3f} [{row['variance_ratio_ci95'][0]:.3f}, {row['variance_ratio_ci95'][1]:.3f}]"
+            for row in rows
         )
+        along_text = ", ".join(f"{row['along_reference_ratio_to_none']:.3f}" for row in rows)
+        cos_text = ", ".join(f"{row['cosine_diff_to_none_mean']:+.4f} ± {row['cosine_diff_to_none_se']:.4f}" for row in rows)
         lines.append(
-            f"- **{estimator}**: total variance {min(ratios):.3g}-{max(ratios):.3g} x that of `none` ({verdict}); "
-            f"mean cosine to the reference {min(cos_gain):+.3f} to {max(cos_gain):+.3f} relative to `none`."
+            f"- **{estimator}** (B = {', '.join(map(str, sizes))}): total variance ratio to `none` {ratio_text} (95% paired "
+            f"bootstrap CI); below 1 at {sizes_text(below)}, above 1 at {sizes_text(above)}. Mean component along the "
+            f"reference direction, ratio to `none`: {along_text}. Cosine to the reference minus that of `none` on the same "
+            f"batch: {cos_text} (± SE); more than 2 SE better at {sizes_text(better)}, worse at {sizes_text(worse)}."
         )
+    lines.append(
+        "- A smaller total variance does not make a better estimate by itself: an estimator that shrinks every estimate "
+        "by a factor c has c^2 times the variance and the same direction. When the total variance ratio is close to the "
+        "square of the along-reference ratio, the reduction is mostly such shrinkage (a bias in scale). The TRPO step "
+        "scales its direction to the KL bound, so for it only the direction matters, which the cosine measures."
+    )
     slopes = {
         estimator: loglog_slope(sizes, [by_size[str(s)][estimator]["total_variance"] for s in sizes])
         for estimator in ESTIMATORS
     }
     lines.append(
-        "- Log-log slope of total variance against B (-1 for independent samples): "
+        "- Log-log slope of total variance against B (-1 when the batches' steps are effectively independent): "
         + ", ".join(f"{estimator} {slope:.2f}" for estimator, slope in slopes.items())
         + "."
     )
-    best = [min(ESTIMATORS, key=lambda e: by_size[str(size)][e]["total_variance"]) for size in sizes]
-    lines.append("- Lowest total variance: " + ", ".join(f"B={size}: {e}" for size, e in zip(sizes, best, strict=True)) + ".")
     lines.append(
         f"- The reference ({reference['steps']} steps, `{reference['estimator']}`) is itself noisy: the means of its two "
         f"halves have cosine {reference['half_split_cosine']:.3f}, and the estimated total variance of the reference, "
         f"{reference['total_variance_of_mean']:.3g}, is {reference['total_variance_of_mean'] / reference['norm'] ** 2:.2f} "
         "x its squared norm. The cosines are therefore bounded below 1 even for a perfect estimator; compare them "
-        "between estimators rather than with 1."
-    )
-    bias = [
-        (size, e, by_size[str(size)][e]["cosine_of_mean_estimate"]) for size in sizes for e in ("conservative", "aggressive")
-    ]
-    lines.append(
-        "- Cosine of the mean of the batch estimates to the reference, against that of the unbiased `none` on the same "
-        "batches (a lower value than `none`'s would point to the bias of the adaptive eta; both are limited by noise): "
-        + ", ".join(
-            f"B={size} {e} {value:.3f} (none {by_size[str(size)]['none']['cosine_of_mean_estimate']:.3f})"
-            for size, e, value in bias
-        )
-        + "."
+        "between estimators (the paired differences) rather than with 1."
     )
     lines.append(
         "- One training snapshot and one seed: the control variate's effect depends on how good the critic Q_w is at "
@@ -343,12 +400,17 @@ def to_markdown(result: dict) -> str:
         f"gymnasium {info['gymnasium']}, mujoco {info['mujoco']}",
         "",
         "Total variance: trace of the covariance of the flattened estimate across batches (sum over parameters of the "
-        "per-coordinate variance, ddof=1). Cosine: of each batch estimate to the reference, mean ± std over batches. "
-        "cos(mean): cosine of the mean of the batch estimates to the reference. eta != 0: fraction of samples on which "
-        "the control variate is active (for aggressive, the fraction with eta = -1 in brackets).",
+        "per-coordinate variance, ddof=1); the CI of its ratio to `none` is a paired bootstrap over batches "
+        f"({result['n_bootstrap']} resamples). along ref. / none: mean component of the estimates along the reference "
+        "direction, relative to `none` (below 1: the estimates are shorter in that direction). Cosine: of each batch "
+        "estimate to the reference, mean ± std over batches. Δcos vs none: the paired difference of the cosine to that "
+        "of `none` on the same batch, mean ± standard error. cos(mean): cosine of the mean of the batch estimates to the "
+        "reference. eta != 0: fraction of samples on which the control variate is active (for aggressive, the fraction "
+        "with eta = -1 in brackets).",
         "",
-        "| B | estimator | total variance | ratio to none | cosine to reference | cos(mean) | mean norm | eta != 0 |",
-        "|---|---|---|---|---|---|---|---|",
+        "| B | estimator | total variance | ratio to none [95% CI] | along ref. / none | cosine to reference | "
+        "Δcos vs none (± SE) | cos(mean) | eta != 0 |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for size in result["batch_sizes"]:
         for estimator in ESTIMATORS:
@@ -356,10 +418,13 @@ def to_markdown(result: dict) -> str:
             eta = f"{row['eta_active_fraction']:.3f}"
             if estimator == "aggressive":
                 eta += f" ({row['eta_negative_fraction']:.3f})"
+            low, high = row["variance_ratio_ci95"]
             lines.append(
-                f"| {size} | {estimator} | {row['total_variance']:.4g} | {row['variance_ratio_to_none']:.3f} | "
-                f"{row['cosine_mean']:.3f} ± {row['cosine_std']:.3f} | {row['cosine_of_mean_estimate']:.3f} | "
-                f"{row['mean_norm']:.4g} | {eta} |"
+                f"| {size} | {estimator} | {row['total_variance']:.4g} | {row['variance_ratio_to_none']:.3f} "
+                f"[{low:.3f}, {high:.3f}] | {row['along_reference_ratio_to_none']:.3f} | "
+                f"{row['cosine_mean']:.3f} ± {row['cosine_std']:.3f} | "
+                f"{row['cosine_diff_to_none_mean']:+.4f} ± {row['cosine_diff_to_none_se']:.4f} | "
+                f"{row['cosine_of_mean_estimate']:.3f} | {eta} |"
             )
     lines += ["", "![variance](variance.png)", "", "## Reading", "", *reading(result), ""]
     return "\n".join(lines)
@@ -419,6 +484,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--batch-sizes", type=int, nargs="+", default=[1000, 2000, 5000], help="batch sizes B (env steps per batch)"
     )
     parser.add_argument("--n-batches", type=int, default=50, help="independent batches per batch size")
+    parser.add_argument(
+        "--n-bootstrap", type=int, default=2000, help="paired bootstrap resamples for the CI of the variance ratio"
+    )
     parser.add_argument("--reference-steps", type=int, default=50_000, help="env steps of the reference gradient")
     parser.add_argument(
         "--reference-batch", type=int, default=None, help="steps per batch of the reference (default: largest batch size)"
@@ -457,12 +525,13 @@ def main(argv: list[str] | None = None) -> None:
     reference_s = time.perf_counter() - reference_start
 
     batches_start = time.perf_counter()
+    rng = np.random.default_rng(measurement_seed)  # bootstrap resamples
     results = {}
     for size in args.batch_sizes:
         size_start = time.perf_counter()
         set_batch_steps(model, size)
         estimates, fractions = sample_estimates(model, args.n_batches)
-        results[str(size)] = summarize(estimates, fractions, reference["gradient"])
+        results[str(size)] = summarize(estimates, fractions, reference["gradient"], args.n_bootstrap, rng)
         print(
             f"B={size}: {time.perf_counter() - size_start:.0f} s, ratio to none "
             + ", ".join(f"{e} {results[str(size)][e]['variance_ratio_to_none']:.3f}" for e in ESTIMATORS),
@@ -495,6 +564,7 @@ def main(argv: list[str] | None = None) -> None:
         },
         "batch_sizes": args.batch_sizes,
         "n_batches": args.n_batches,
+        "n_bootstrap": args.n_bootstrap,
         "estimators": list(ESTIMATORS),
         "reference": {**{k: v for k, v in reference.items() if k != "gradient"}},
         "results": results,

@@ -1,11 +1,14 @@
 """Smoke test of benchmarks/variance.py: the gradient-variance benchmark end to end on a tiny Pendulum budget."""
 
+import importlib.util
 import json
 import math
 import os
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 ESTIMATORS = ("none", "standard", "conservative", "aggressive")
@@ -23,6 +26,11 @@ ARGS = [
 ROW_KEYS = {
     "total_variance",
     "variance_ratio_to_none",
+    "variance_ratio_ci95",
+    "cosine_diff_to_none_mean",
+    "cosine_diff_to_none_se",
+    "along_reference_mean",
+    "along_reference_ratio_to_none",
     "cosine_mean",
     "cosine_std",
     "cosine_of_mean_estimate",
@@ -64,6 +72,9 @@ def test_variance_benchmark(tmp_path: Path) -> None:
         rows = result["results"][str(size)]
         assert set(rows) == set(ESTIMATORS)
         assert rows["none"]["variance_ratio_to_none"] == 1.0
+        assert rows["none"]["variance_ratio_ci95"] == [1.0, 1.0]
+        assert rows["none"]["cosine_diff_to_none_mean"] == 0.0
+        assert math.isclose(rows["none"]["along_reference_ratio_to_none"], 1.0)
         for estimator, row in rows.items():
             assert set(row) == ROW_KEYS, estimator
             assert len(row["cosines"]) == 3
@@ -80,3 +91,19 @@ def test_variance_benchmark(tmp_path: Path) -> None:
     assert "| B | estimator | total variance |" in markdown
     assert result["command"] in markdown
     assert result["machine"]["cpu"] in markdown
+
+
+def test_bootstrap_variance_ratios() -> None:
+    """The Gram-matrix shortcut gives the total variance of the resampled batches computed directly."""
+    spec = importlib.util.spec_from_file_location("variance", ROOT / "benchmarks" / "variance.py")
+    variance = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(variance)
+    rng = np.random.default_rng(0)
+    estimates = {"none": rng.normal(size=(7, 5)), "standard": 0.5 * rng.normal(size=(7, 5)) + 3.0}
+    ratios = variance.bootstrap_variance_ratios(estimates, 4, np.random.default_rng(1))
+    counts = np.random.default_rng(1).multinomial(7, np.full(7, 1 / 7), size=4)
+    for resample, count in enumerate(counts):
+        index = np.repeat(np.arange(7), count)
+        direct = [estimates[e][index].var(axis=0, ddof=1).sum() for e in ("standard", "none")]
+        assert math.isclose(ratios["standard"][resample], direct[0] / direct[1], rel_tol=1e-9)
+        assert ratios["none"][resample] == 1.0
