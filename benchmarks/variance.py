@@ -36,6 +36,7 @@ training; only the episode that straddles a batch boundary links two batches.
     python benchmarks/variance.py      # Hopper-v5: writes docs/benchmarks/variance.md, variance.json, variance.png
     python benchmarks/variance.py --env Pendulum-v1 --train-steps 2000 --n-steps-train 500 --learning-starts 500 \\
         --batch-sizes 200 400 --n-batches 3 --reference-steps 800 --reference-batch 400 --output /tmp/variance  # smoke
+    python benchmarks/variance.py --from-json docs/benchmarks/variance.json   # rewrite the .md and .png only
 """
 
 import argparse
@@ -344,11 +345,24 @@ def reading(result: dict) -> list[str]:
             f"reference direction, ratio to `none`: {along_text}. Cosine to the reference minus that of `none` on the same "
             f"batch: {cos_text} (± SE); more than 2 SE better at {sizes_text(better)}, worse at {sizes_text(worse)}."
         )
+    scale_free = {
+        estimator: [
+            by_size[str(size)][estimator]["variance_ratio_to_none"]
+            / by_size[str(size)][estimator]["along_reference_ratio_to_none"] ** 2
+            for size in sizes
+        ]
+        for estimator in ESTIMATORS[1:]
+    }
     lines.append(
         "- A smaller total variance does not make a better estimate by itself: an estimator that shrinks every estimate "
-        "by a factor c has c^2 times the variance and the same direction. When the total variance ratio is close to the "
-        "square of the along-reference ratio, the reduction is mostly such shrinkage (a bias in scale). The TRPO step "
-        "scales its direction to the KL bound, so for it only the direction matters, which the cosine measures."
+        "by a factor c has c^2 times the variance and the same direction. The total variance ratio divided by the "
+        "square of the along-reference ratio removes that scale (below 1: less noise per unit of gradient along the "
+        "reference direction): "
+        + "; ".join(
+            f"{estimator} " + ", ".join(f"{value:.3f}" for value in values) for estimator, values in scale_free.items()
+        )
+        + f" (B = {', '.join(map(str, sizes))}). The TRPO step scales its direction to the KL bound, so for it only "
+        "the direction matters, which the cosine measures."
     )
     slopes = {
         estimator: loglog_slope(sizes, [by_size[str(s)][estimator]["total_variance"] for s in sizes])
@@ -467,6 +481,14 @@ def plot(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def write_report(result: dict, output: Path) -> None:
+    """Write variance.md and variance.png of ``result`` into ``output`` (and print the markdown)."""
+    plot(result, output / "variance.png")
+    markdown = to_markdown(result)
+    (output / "variance.md").write_text(markdown)
+    print(markdown)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Hopper-v5", help="environment id")
@@ -500,6 +522,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="keep advantage normalisation on the frozen model (the variances of the estimators are then not comparable)",
     )
     parser.add_argument("--output", type=Path, default=Path("docs/benchmarks"), help="folder for variance.md/.json/.png")
+    parser.add_argument(
+        "--from-json",
+        type=Path,
+        default=None,
+        help="measure nothing: rewrite variance.md and variance.png in --output from this variance.json",
+    )
     args = parser.parse_args(argv)
     if args.n_batches < 2:
         parser.error("--n-batches must be at least 2 to estimate a variance")
@@ -510,6 +538,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
+    if args.from_json is not None:
+        result = json.loads(args.from_json.read_text())
+        args.output.mkdir(parents=True, exist_ok=True)
+        write_report(result, args.output)
+        return
     th.set_num_threads(1)
     start = time.perf_counter()
     set_random_seed(args.seed)
@@ -573,10 +606,7 @@ def main(argv: list[str] | None = None) -> None:
     }
     args.output.mkdir(parents=True, exist_ok=True)
     (args.output / "variance.json").write_text(json.dumps(result, indent=2))
-    plot(result, args.output / "variance.png")
-    markdown = to_markdown(result)
-    (args.output / "variance.md").write_text(markdown)
-    print(markdown)
+    write_report(result, args.output)
     if not frozen_check:
         raise RuntimeError("The measurement changed a parameter or a VecNormalize statistic: the model was not frozen")
 

@@ -92,6 +92,27 @@ def test_variance_benchmark(tmp_path: Path) -> None:
     assert result["command"] in markdown
     assert result["machine"]["cpu"] in markdown
 
+    # --from-json rewrites the report from the json alone, identically
+    again = tmp_path / "again"
+    process = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "variance.py"),
+            "--from-json",
+            str(tmp_path / "variance.json"),
+            "--output",
+            str(again),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
+    assert process.returncode == 0, process.stderr
+    assert (again / "variance.md").read_text() == markdown
+    assert (again / "variance.png").is_file()
+    assert not (again / "variance.json").exists()
+
 
 def test_bootstrap_variance_ratios() -> None:
     """The Gram-matrix shortcut gives the total variance of the resampled batches computed directly."""
