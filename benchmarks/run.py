@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 import yaml
+from machine import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_RESULTS = ROOT / "benchmarks" / "results"
@@ -200,16 +201,10 @@ def versions() -> dict[str, str]:
 
 def machine() -> dict[str, Any]:
     """:return: platform, CPU model and core counts"""
-    cpu_model = platform.processor() or "unknown"
-    with contextlib.suppress(OSError), open("/proc/cpuinfo") as file:
-        for line in file:
-            if line.startswith("model name"):
-                cpu_model = line.split(":", 1)[1].strip()
-                break
     info: dict[str, Any] = {
         "platform": platform.platform(),
         "machine": platform.machine(),
-        "cpu_model": cpu_model,
+        "cpu_model": cpu_model(),
         "cpu_count": os.cpu_count(),
     }
     if hasattr(os, "sched_getaffinity"):

@@ -15,13 +15,13 @@ The measurements are interleaved (A B A B ...) and the median of the per-round r
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from pathlib import Path
 
 import numpy as np
 import torch as th
+from machine import machine_info
 from sb3_contrib import TRPO
 from stable_baselines3 import PPO
 from stable_baselines3.common.utils import polyak_update
@@ -119,32 +119,6 @@ def bench_env_steps(env_id: str, steps: int, rounds: int, n_steps: int, qf_updat
         "qprop_qf_updates_ratio": qf_updates_ratio,
         "steps_per_s": {k: statistics.median(v) for k, v in rates.items()},
         "ratio_over_trpo": ratios,
-    }
-
-
-def machine_info() -> dict:
-    cpu = "unknown"
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.is_file():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    import gymnasium
-    import mujoco
-    import sb3_contrib
-    import stable_baselines3
-
-    return {
-        "cpu": cpu,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": th.__version__,
-        "torch_threads": th.get_num_threads(),
-        "stable_baselines3": stable_baselines3.__version__,
-        "sb3_contrib": sb3_contrib.__version__,
-        "gymnasium": gymnasium.__version__,
-        "mujoco": mujoco.__version__,
     }
 
 

@@ -41,7 +41,6 @@ training; only the episode that straddles a batch boundary links two batches.
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -49,6 +48,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from machine import machine_info
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
@@ -272,33 +272,6 @@ def parameter_snapshot(model: QProp) -> np.ndarray:
         )
         parts += [np.ravel(value).astype(np.float64) for value in statistics]
     return np.concatenate(parts)
-
-
-def machine_info() -> dict[str, Any]:
-    """:return: CPU model, platform and the versions of the libraries"""
-    import gymnasium
-    import mujoco
-    import sb3_contrib
-    import stable_baselines3
-
-    cpu = "unknown"
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.is_file():
-        for line in cpuinfo.read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    return {
-        "cpu": cpu,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "torch": th.__version__,
-        "torch_threads": th.get_num_threads(),
-        "stable_baselines3": stable_baselines3.__version__,
-        "sb3_contrib": sb3_contrib.__version__,
-        "gymnasium": gymnasium.__version__,
-        "mujoco": mujoco.__version__,
-    }
 
 
 def loglog_slope(batch_sizes: list[int], values: list[float]) -> float:

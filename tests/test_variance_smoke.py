@@ -116,6 +116,7 @@ def test_variance_benchmark(tmp_path: Path) -> None:
 
 def test_bootstrap_variance_ratios() -> None:
     """The Gram-matrix shortcut gives the total variance of the resampled batches computed directly."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))  # the scripts import their sibling machine.py
     spec = importlib.util.spec_from_file_location("variance", ROOT / "benchmarks" / "variance.py")
     variance = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(variance)
