@@ -425,7 +425,9 @@ class QProp(OnPolicyAlgorithm):
 
     # ------------------------------------------------------------------ policy step (Eq. 9)
 
-    def _policy_batch(self, observations: th.Tensor, actions: th.Tensor, advantages: th.Tensor, eta_mode: str):
+    def _policy_batch(
+        self, observations: th.Tensor, actions: th.Tensor, advantages: th.Tensor, eta_mode: str
+    ) -> tuple[th.Tensor, th.Tensor, float, th.Tensor]:
         """
         A_bar (Eq. 8) from the current critic, eta (Section 3.2) and the learning signal l with the analytic scale c.
 
@@ -466,7 +468,9 @@ class QProp(OnPolicyAlgorithm):
             objective = objective + analytic_scale * (eta * self.policy.qf(observations, mean_actions)).mean()
         return objective, distribution
 
-    def _trpo_step(self, actor_params: list[nn.Parameter], surrogate, old_distribution: Distribution) -> tuple[bool, float]:
+    def _trpo_step(
+        self, actor_params: list[nn.Parameter], surrogate: "_Surrogate", old_distribution: Distribution
+    ) -> tuple[bool, float]:
         """
         Natural gradient step: CG on the Fisher (KL Hessian), step to the KL bound, backtracking line search on the
         full surrogate (Q term included) under the KL bound.
@@ -501,7 +505,7 @@ class QProp(OnPolicyAlgorithm):
             _set_flat_params(actor_params, original_params)
         return False, 0.0
 
-    def _adam_step(self, actor_params: list[nn.Parameter], surrogate, old_distribution: Distribution) -> float:
+    def _adam_step(self, actor_params: list[nn.Parameter], surrogate: "_Surrogate", old_distribution: Distribution) -> float:
         """``policy_gradient_steps`` Adam steps on the surrogate, stopping early beyond ``target_kl``. :return: KL"""
         kl_div = 0.0
         for _ in range(self.policy_gradient_steps):
@@ -663,7 +667,16 @@ class QProp(OnPolicyAlgorithm):
 class _Surrogate:
     """The surrogate L(theta) on one fixed batch, as a callable for the policy step."""
 
-    def __init__(self, model: QProp, observations, actions, old_log_prob, signal, eta, analytic_scale: float):
+    def __init__(
+        self,
+        model: QProp,
+        observations: th.Tensor,
+        actions: th.Tensor,
+        old_log_prob: th.Tensor,
+        signal: th.Tensor,
+        eta: th.Tensor,
+        analytic_scale: float,
+    ):
         self.model = model
         self.observations = observations
         self.args = (observations, actions, old_log_prob, signal, eta, analytic_scale)
