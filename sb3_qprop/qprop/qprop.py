@@ -1,5 +1,7 @@
 import copy
 from collections import deque
+from collections.abc import Callable
+from functools import partial
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -469,7 +471,10 @@ class QProp(OnPolicyAlgorithm):
         return objective, distribution
 
     def _trpo_step(
-        self, actor_params: list[nn.Parameter], surrogate: "_Surrogate", old_distribution: Distribution
+        self,
+        actor_params: list[nn.Parameter],
+        surrogate: Callable[[], tuple[th.Tensor, Distribution]],
+        old_distribution: Distribution,
     ) -> tuple[bool, float]:
         """
         Natural gradient step: CG on the Fisher (KL Hessian), step to the KL bound, backtracking line search on the
@@ -505,7 +510,13 @@ class QProp(OnPolicyAlgorithm):
             _set_flat_params(actor_params, original_params)
         return False, 0.0
 
-    def _adam_step(self, actor_params: list[nn.Parameter], surrogate: "_Surrogate", old_distribution: Distribution) -> float:
+    def _adam_step(
+        self,
+        actor_params: list[nn.Parameter],
+        surrogate: Callable[[], tuple[th.Tensor, Distribution]],
+        old_distribution: Distribution,
+        observations: th.Tensor,
+    ) -> float:
         """``policy_gradient_steps`` Adam steps on the surrogate, stopping early beyond ``target_kl``. :return: KL"""
         kl_div = 0.0
         for _ in range(self.policy_gradient_steps):
@@ -516,7 +527,7 @@ class QProp(OnPolicyAlgorithm):
                 param.grad = gradient
             self.actor_optimizer.step()
             with th.no_grad():
-                kl_div = kl_divergence(self.policy.get_distribution(surrogate.observations), old_distribution).mean().item()
+                kl_div = kl_divergence(self.policy.get_distribution(observations), old_distribution).mean().item()
             if kl_div > self.target_kl:
                 break
         return kl_div
@@ -543,7 +554,7 @@ class QProp(OnPolicyAlgorithm):
         advantages = rollout_data.advantages
         eta_mode = self.eta_mode if self._use_control_variate() else "none"
         eta, signal, scale, taylor_adv = self._policy_batch(observations, actions, advantages, eta_mode)
-        surrogate = _Surrogate(self, observations, actions, rollout_data.old_log_prob, signal, eta, scale)
+        surrogate = partial(self._surrogate, observations, actions, rollout_data.old_log_prob, signal, eta, scale)
         actor_params = [param for _, param in self.policy.actor_named_parameters()]
         with th.no_grad():
             old_distribution = copy.copy(self.policy.get_distribution(observations))
@@ -551,7 +562,7 @@ class QProp(OnPolicyAlgorithm):
             success, kl_div = self._trpo_step(actor_params, surrogate, old_distribution)
             self.logger.record("train/is_line_search_success", float(success))
         else:
-            kl_div = self._adam_step(actor_params, surrogate, old_distribution)
+            kl_div = self._adam_step(actor_params, surrogate, old_distribution, observations)
 
         # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO).
         value_losses = []
@@ -662,27 +673,6 @@ class QProp(OnPolicyAlgorithm):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
-
-
-class _Surrogate:
-    """The surrogate L(theta) on one fixed batch, as a callable for the policy step."""
-
-    def __init__(
-        self,
-        model: QProp,
-        observations: th.Tensor,
-        actions: th.Tensor,
-        old_log_prob: th.Tensor,
-        signal: th.Tensor,
-        eta: th.Tensor,
-        analytic_scale: float,
-    ):
-        self.model = model
-        self.observations = observations
-        self.args = (observations, actions, old_log_prob, signal, eta, analytic_scale)
-
-    def __call__(self) -> tuple[th.Tensor, Distribution]:
-        return self.model._surrogate(*self.args)
 
 
 def critic_update(
