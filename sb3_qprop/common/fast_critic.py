@@ -49,25 +49,31 @@ def supports_fused_update(qf: nn.Module, optimizer: th.optim.Optimizer) -> bool:
     )
 
 
+def unflatten_like(flat: th.Tensor, like: list[th.Tensor]) -> list[th.Tensor]:
+    """:return: views of consecutive slices of ``flat`` shaped like the tensors of ``like``"""
+    views, start = [], 0
+    for tensor in like:
+        views.append(flat[start : start + tensor.numel()].view_as(tensor))
+        start += tensor.numel()
+    return views
+
+
+def copy_flat_into(tensors: list[th.Tensor], flat: th.Tensor) -> None:
+    """Copy the consecutive slices of ``flat`` into ``tensors`` in place (their storage is kept)."""
+    with th.no_grad():
+        for tensor, view in zip(tensors, unflatten_like(flat, tensors), strict=True):
+            tensor.copy_(view)
+
+
 class _FlatLayers:
     """A flat copy of the weights and biases of a list of Linear layers, with (weight.T, bias) views per layer."""
 
     def __init__(self, tensors: list[th.Tensor]):
         self.flat = th.cat([tensor.detach().reshape(-1) for tensor in tensors])
-        self.views = self.unflatten(self.flat, tensors)
-
-    @staticmethod
-    def unflatten(flat: th.Tensor, like: list[th.Tensor]) -> list[th.Tensor]:
-        views, start = [], 0
-        for tensor in like:
-            views.append(flat[start : start + tensor.numel()].view_as(tensor))
-            start += tensor.numel()
-        return views
+        self.views = unflatten_like(self.flat, tensors)
 
     def write_back(self, tensors: list[th.Tensor]) -> None:
-        with th.no_grad():
-            for tensor, view in zip(tensors, self.views, strict=True):
-                tensor.copy_(view)
+        copy_flat_into(tensors, self.flat)
 
 
 class FusedCriticTrainer:
@@ -94,7 +100,7 @@ class FusedCriticTrainer:
         self.online = _FlatLayers(self.params)
         self.target = _FlatLayers(self.target_params)
         self.grad_flat = th.zeros_like(self.online.flat)
-        self.grads = _FlatLayers.unflatten(self.grad_flat, self.params)
+        self.grads = unflatten_like(self.grad_flat, self.params)
         # Adam state: the optimizer's, flattened (zeros before its first step)
         state = [optimizer.state.get(param, {}) for param in self.params]
         if all("exp_avg" in s for s in state):
@@ -179,8 +185,8 @@ class FusedCriticTrainer:
         """Copy parameters, target parameters, gradients and Adam state back into the modules and the optimizer."""
         self.online.write_back(self.params)
         self.target.write_back(self.target_params)
-        exp_avgs = _FlatLayers.unflatten(self.exp_avg, self.params)
-        exp_avg_sqs = _FlatLayers.unflatten(self.exp_avg_sq, self.params)
+        exp_avgs = unflatten_like(self.exp_avg, self.params)
+        exp_avg_sqs = unflatten_like(self.exp_avg_sq, self.params)
         for param, grad, exp_avg, exp_avg_sq in zip(self.params, self.grads, exp_avgs, exp_avg_sqs, strict=True):
             param.grad = grad.clone()
             self.optimizer.state[param] = {

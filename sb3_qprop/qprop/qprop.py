@@ -28,7 +28,7 @@ from sb3_qprop.common.control_variate import (
     learning_signal,
     taylor_advantage,
 )
-from sb3_qprop.common.fast_critic import FusedCriticTrainer, supports_fused_update
+from sb3_qprop.common.fast_critic import FusedCriticTrainer, copy_flat_into, supports_fused_update
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
 SelfQProp = TypeVar("SelfQProp", bound="QProp")
@@ -240,9 +240,9 @@ class QProp(OnPolicyAlgorithm):
     def _setup_model(self) -> None:
         super()._setup_model()
         # Fused Adam: one kernel per step instead of a Python loop over parameters (much faster for small nets).
-        self.qf_optimizer = th.optim.Adam(self.policy.qf.parameters(), lr=self.qf_learning_rate, **_fused_if_supported())
+        self.qf_optimizer = th.optim.Adam(self.policy.qf.parameters(), lr=self.qf_learning_rate, fused=True)
         actor_params = [param for _, param in self.policy.actor_named_parameters()]
-        self.actor_optimizer = th.optim.Adam(actor_params, lr=self.policy_learning_rate, **_fused_if_supported())
+        self.actor_optimizer = th.optim.Adam(actor_params, lr=self.policy_learning_rate, fused=True)
         # The replay buffer is allocated when learning starts (``_setup_learn``), so that loading a
         # model to evaluate it does not allocate ``buffer_size`` transitions.
 
@@ -501,13 +501,13 @@ class QProp(OnPolicyAlgorithm):
         with th.no_grad():
             step_fraction = 1.0
             for _ in range(self.line_search_max_iter):
-                _set_flat_params(actor_params, original_params + step_fraction * max_step * search_direction)
+                copy_flat_into(actor_params, original_params + step_fraction * max_step * search_direction)
                 new_objective, new_distribution = surrogate()
                 new_kl = kl_divergence(new_distribution, old_distribution).mean().item()
                 if new_kl <= self.target_kl and new_objective.item() > old_objective:
                     return True, new_kl
                 step_fraction *= self.line_search_shrinking_factor
-            _set_flat_params(actor_params, original_params)
+            copy_flat_into(actor_params, original_params)
         return False, 0.0
 
     def _adam_step(
@@ -700,18 +700,6 @@ def critic_update(
     loss.backward()
     optimizer.step()
     return loss.detach()
-
-
-def _set_flat_params(params: list[nn.Parameter], flat: th.Tensor) -> None:
-    start = 0
-    for param in params:
-        param.data.copy_(flat[start : start + param.numel()].view_as(param))
-        start += param.numel()
-
-
-def _fused_if_supported() -> dict[str, bool]:
-    # Fused Adam exists on the CPU from torch 2.4 on.
-    return {"fused": True} if tuple(int(x) for x in th.__version__.split(".")[:2]) >= (2, 4) else {}
 
 
 def _check_finite(values: np.ndarray, what: str, num_timesteps: int) -> None:
