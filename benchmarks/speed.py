@@ -96,17 +96,37 @@ def make_algo(name: str, env_id: str, n_steps: int, qf_updates_ratio: float):
     return PPO("MlpPolicy", env_id, n_steps=n_steps, batch_size=64, seed=0)
 
 
+def time_critic_training(model: QProp, totals: list[float]) -> None:
+    """Make ``model._train_critic`` add its wall-clock time to ``totals[0]``."""
+    train_critic = model._train_critic
+
+    def timed(gradient_steps: int) -> tuple[float, float]:
+        start = time.perf_counter()
+        result = train_critic(gradient_steps)
+        totals[0] += time.perf_counter() - start
+        return result
+
+    model._train_critic = timed  # type: ignore[method-assign]
+
+
 def bench_env_steps(env_id: str, steps: int, rounds: int, n_steps: int, qf_updates_ratio: float) -> dict:
     algos = ["trpo", "qprop", "qprop_autograd", "ppo"]
     models = {name: make_algo(name, env_id, n_steps, qf_updates_ratio) for name in algos}
     for model in models.values():  # warm up (and fill QProp's replay buffer past learning_starts)
         model.learn(n_steps, reset_num_timesteps=False)
+    critic_seconds = [0.0]
+    time_critic_training(models["qprop"], critic_seconds)
     rates: dict[str, list[float]] = {name: [] for name in algos}
+    critic_shares = []
     for _ in range(rounds):
         for name, model in models.items():
+            critic_seconds[0] = 0.0
             start = time.perf_counter()
             model.learn(steps, reset_num_timesteps=False)
-            rates[name].append(steps / (time.perf_counter() - start))
+            elapsed = time.perf_counter() - start
+            rates[name].append(steps / elapsed)
+            if name == "qprop":
+                critic_shares.append(critic_seconds[0] / elapsed)
     ratios = {
         name: statistics.median([r / t for r, t in zip(rates[name], rates["trpo"], strict=True)])
         for name in ("qprop", "qprop_autograd", "ppo")
@@ -119,6 +139,8 @@ def bench_env_steps(env_id: str, steps: int, rounds: int, n_steps: int, qf_updat
         "qprop_qf_updates_ratio": qf_updates_ratio,
         "steps_per_s": {k: statistics.median(v) for k, v in rates.items()},
         "ratio_over_trpo": ratios,
+        "qprop_critic_share": statistics.median(critic_shares),
+        "rates": rates,
     }
 
 
@@ -155,6 +177,8 @@ def to_markdown(result: dict, command: str) -> str:
         f"| QProp, `fused_critic=False` | {env['steps_per_s']['qprop_autograd']:.0f} "
         f"| {env['ratio_over_trpo']['qprop_autograd']:.2f} |",
         f"| SB3 PPO | {env['steps_per_s']['ppo']:.0f} | {env['ratio_over_trpo']['ppo']:.2f} |",
+        "",
+        f"Critic training (`_train_critic`) took {100 * env['qprop_critic_share']:.0f}% of QProp's wall-clock time.",
         "",
     ]
     return "\n".join(lines)

@@ -15,8 +15,6 @@ The flat copies are made when a trainer is created and written back to the modul
 ``tests/test_fast_critic.py`` checks the result against the autograd update with ``torch.optim.Adam``.
 """
 
-import math
-
 import torch as th
 from torch import nn
 
@@ -110,23 +108,31 @@ class FusedCriticTrainer:
         else:
             self.exp_avg, self.exp_avg_sq = th.zeros_like(self.online.flat), th.zeros_like(self.online.flat)
             self.step_count = 0
-        self.denominator = th.empty_like(self.online.flat)
+        self.state_step = th.tensor(float(self.step_count), dtype=th.float32)
         self.n_layers = len(self.params) // 2
+        # (weight.T, bias) per layer, made once: views stay valid because every update is in place
+        self.online_layers = self._layers(self.online.views)
+        self.target_layers = self._layers(self.target.views)
 
-    def _forward(self, views: list[th.Tensor], obs: th.Tensor, actions: th.Tensor, keep: bool):
-        """:return: Q values (batch, 1), and if ``keep`` the input and pre-activation of every layer"""
-        inputs, pre_activations = [], []
+    def _layers(self, views: list[th.Tensor]) -> list[tuple[th.Tensor, th.Tensor]]:
+        return [(views[2 * index].t(), views[2 * index + 1]) for index in range(len(views) // 2)]
+
+    def _forward(self, layers: list[tuple[th.Tensor, th.Tensor]], obs: th.Tensor, actions: th.Tensor, keep: bool):
+        """:return: Q values (batch, 1), and if ``keep`` the input and ReLU output of every layer"""
+        inputs, outputs = [], []
         hidden = obs
-        for index in range(self.n_layers):
+        last = self.n_layers - 1
+        for index, (weight_t, bias) in enumerate(layers):
             if index == self.action_layer:
                 hidden = th.cat([hidden, actions], dim=1)
-            weight, bias = views[2 * index], views[2 * index + 1]
-            z = th.addmm(bias, hidden, weight.t())
             if keep:
                 inputs.append(hidden)
-                pre_activations.append(z)
-            hidden = z if index == self.n_layers - 1 else th.relu(z)
-        return hidden, inputs, pre_activations
+            hidden = th.addmm(bias, hidden, weight_t)
+            if index != last:
+                hidden.relu_()  # in place: relu(z) > 0 exactly where z > 0, so the output serves as the ReLU mask
+                if keep:
+                    outputs.append(hidden)
+        return hidden, inputs, outputs
 
     @th.no_grad()
     def __call__(
@@ -145,23 +151,22 @@ class FusedCriticTrainer:
         :param not_done_discounts: gamma * (1 - done), shape (batch, 1)
         :return: the TD errors Q_w(s, a) - y before the step, shape (batch, 1)
         """
-        target_q, _, _ = self._forward(self.target.views, next_observations, next_mean_actions, keep=False)
+        target_q, _, _ = self._forward(self.target_layers, next_observations, next_mean_actions, keep=False)
         target = th.addcmul(rewards, not_done_discounts, target_q)
-        q_values, inputs, pre_activations = self._forward(self.online.views, observations, actions, keep=True)
+        q_values, inputs, outputs = self._forward(self.online_layers, observations, actions, keep=True)
         error = q_values - target
 
         # Backward pass of the MSE through the ReLU MLP, straight into the flat gradient.
         grad_z = error * (2.0 / error.shape[0])
         for index in range(self.n_layers - 1, -1, -1):
-            weight = self.online.views[2 * index]
             th.mm(grad_z.t(), inputs[index], out=self.grads[2 * index])
             th.sum(grad_z, dim=0, out=self.grads[2 * index + 1])
             if index == 0:
                 break
-            grad_input = grad_z @ weight
+            grad_input = grad_z @ self.online.views[2 * index]
             if index == self.action_layer:
                 grad_input = grad_input[:, : grad_input.shape[1] - actions.shape[1]]
-            grad_z = th.ops.aten.threshold_backward(grad_input, pre_activations[index - 1], 0)
+            grad_z = th.ops.aten.threshold_backward(grad_input, outputs[index - 1], 0)
 
         self._adam_step()
         # Polyak update: target <- target + tau (online - target)
@@ -169,17 +174,27 @@ class FusedCriticTrainer:
         return error
 
     def _adam_step(self) -> None:
-        """``torch.optim.Adam``'s update (no weight decay, amsgrad or maximize) on the flat vectors."""
+        """``torch.optim.Adam``'s update (no weight decay, amsgrad or maximize) on the flat vectors, as one fused kernel."""
         group = self.optimizer.param_groups[0]
         beta1, beta2 = group["betas"]
         self.step_count += 1
-        self.exp_avg.lerp_(self.grad_flat, 1 - beta1)
-        self.exp_avg_sq.mul_(beta2).addcmul_(self.grad_flat, self.grad_flat, value=1 - beta2)
-        bias_correction1 = 1 - beta1**self.step_count
-        bias_correction2_sqrt = math.sqrt(1 - beta2**self.step_count)
-        th.sqrt(self.exp_avg_sq, out=self.denominator)
-        self.denominator.div_(bias_correction2_sqrt).add_(group["eps"])
-        self.online.flat.addcdiv_(self.exp_avg, self.denominator, value=-group["lr"] / bias_correction1)
+        self.state_step.add_(1)
+        # the kernel behind torch.optim.Adam(fused=True), here on one flat vector
+        th._fused_adam_(
+            [self.online.flat],
+            [self.grad_flat],
+            [self.exp_avg],
+            [self.exp_avg_sq],
+            [],
+            [self.state_step],
+            lr=group["lr"],
+            beta1=beta1,
+            beta2=beta2,
+            weight_decay=0.0,
+            eps=group["eps"],
+            amsgrad=False,
+            maximize=False,
+        )
 
     def write_back(self) -> None:
         """Copy parameters, target parameters, gradients and Adam state back into the modules and the optimizer."""

@@ -398,17 +398,18 @@ class QProp(OnPolicyAlgorithm):
             observations, next_observations = data.observations.float(), data.next_observations.float()
             actions, rewards, dones = data.actions.float(), data.rewards.float(), data.dones.float()
             with th.no_grad():
-                next_mean_actions = self.policy.mean_actions(next_observations)
+                # in pieces of 1024 states, whose activations stay in cache (faster than one pass over the chunk)
+                next_mean_actions = th.cat([self.policy.mean_actions(piece) for piece in next_observations.split(1024)])
                 not_done_discounts = self.gamma * (1.0 - dones)
-            for step in range(steps):
-                batch = slice(step * self.qf_batch_size, (step + 1) * self.qf_batch_size)
-                minibatch = (observations[batch], actions[batch], rewards[batch], next_observations[batch])
+            columns = (observations, actions, rewards, next_observations, next_mean_actions, not_done_discounts, dones)
+            # the minibatches as views, made by one unbind per column
+            for *minibatch, not_done_discount, done in zip(
+                *(column.view(steps, self.qf_batch_size, -1).unbind(0) for column in columns), strict=True
+            ):
                 if trainer is not None:
-                    td_errors.append(trainer(*minibatch, next_mean_actions[batch], not_done_discounts[batch]))
+                    td_errors.append(trainer(*minibatch, not_done_discount))
                 else:
-                    loss = critic_update(
-                        qf, qf_target, self.qf_optimizer, *minibatch, next_mean_actions[batch], dones[batch], self.gamma
-                    )
+                    loss = critic_update(qf, qf_target, self.qf_optimizer, *minibatch, done, self.gamma)
                     # Polyak update in place, one fused call: target <- target + tau (online - target)
                     th._foreach_lerp_(qf_target_params, qf_params, self.tau)
                     losses.append(loss)
