@@ -8,7 +8,8 @@ Polyak step (same forward pass, same gradients, Adam's formula, same target upda
 
 - a hand-written backward pass through the MLP (``threshold_backward`` for the ReLUs, ``out=`` into buffers);
 - all parameters, gradients, Adam moments and target parameters kept as flat vectors with per-layer views, so that
-  Adam and the Polyak update are a handful of kernels on one vector each instead of a loop over tensors.
+  Adam is one call of the kernel behind ``torch.optim.Adam(fused=True)`` and the Polyak update one ``lerp_``, each on
+  one vector instead of a loop over tensors.
 
 The flat copies are made when a trainer is created and written back to the modules and to the optimizer's state by
 :meth:`FusedCriticTrainer.write_back`, so save/load, the analytic term and the autograd path see ordinary tensors.

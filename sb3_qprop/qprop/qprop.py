@@ -376,7 +376,7 @@ class QProp(OnPolicyAlgorithm):
 
         The policy does not change during critic training, so all minibatches of a chunk are drawn in one
         ``ReplayBuffer.sample`` call (i.i.d. with replacement, as separate calls would be) and the target
-        actions mu_theta(s') are computed in one forward pass. With ``fused_critic`` (and a ReLU critic with
+        actions mu_theta(s') are computed for the whole chunk up front. With ``fused_critic`` (and a ReLU critic with
         plain Adam) the steps run through :class:`FusedCriticTrainer`, which computes the same updates faster.
 
         :return: mean critic loss over the steps, and mean Q_w(s, a) over the last chunk after training
