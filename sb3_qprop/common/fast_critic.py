@@ -105,11 +105,12 @@ class FusedCriticTrainer:
         if all("exp_avg" in s for s in state):
             self.exp_avg = th.cat([s["exp_avg"].reshape(-1) for s in state])
             self.exp_avg_sq = th.cat([s["exp_avg_sq"].reshape(-1) for s in state])
-            self.step_count = int(float(state[0]["step"]))
+            steps = float(state[0]["step"])
         else:
             self.exp_avg, self.exp_avg_sq = th.zeros_like(self.online.flat), th.zeros_like(self.online.flat)
-            self.step_count = 0
-        self.state_step = th.tensor(float(self.step_count), dtype=th.float32)
+            steps = 0.0
+        # Adam's step count as the fused kernel (and torch.optim.Adam(fused=True)) keeps it: float32, on the device
+        self.state_step = th.tensor(steps, dtype=th.float32, device=self.online.flat.device)
         self.n_layers = len(self.params) // 2
         # (weight.T, bias) per layer, made once: views stay valid because every update is in place
         self.online_layers = self._layers(self.online.views)
@@ -178,7 +179,6 @@ class FusedCriticTrainer:
         """``torch.optim.Adam``'s update (no weight decay, amsgrad or maximize) on the flat vectors, as one fused kernel."""
         group = self.optimizer.param_groups[0]
         beta1, beta2 = group["betas"]
-        self.step_count += 1
         self.state_step.add_(1)
         # the kernel behind torch.optim.Adam(fused=True), here on one flat vector
         th._fused_adam_(
@@ -206,7 +206,7 @@ class FusedCriticTrainer:
         for param, grad, exp_avg, exp_avg_sq in zip(self.params, self.grads, exp_avgs, exp_avg_sqs, strict=True):
             param.grad = grad.clone()
             self.optimizer.state[param] = {
-                "step": th.tensor(float(self.step_count), dtype=th.float32),
+                "step": self.state_step.clone(),
                 "exp_avg": exp_avg.clone(),
                 "exp_avg_sq": exp_avg_sq.clone(),
             }
