@@ -33,12 +33,18 @@ def main() -> None:
     th.set_num_threads(1)
     args.output.mkdir(parents=True, exist_ok=True)
 
-    env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed), gamma=0.99)
+    # The settings of hyperparams/qprop.yml for MuJoCo: the trust-region settings are rl-zoo3's tuned TRPO values,
+    # and the critic's are the paper's (see docs/benchmarks/results.md for the comparison with the paper's batch of 1000).
+    env = VecNormalize(make_vec_env(args.env, n_envs=2, seed=args.seed), gamma=0.99)
     eval_env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed + 1000), training=False, norm_reward=False)
     model = QProp(
         "MlpPolicy",
         env,
-        n_steps=1000,  # the paper's smallest batch: enough updates within a short budget
+        n_steps=1024,  # per env: batches of 2048 transitions
+        gae_lambda=0.95,
+        cg_max_steps=25,
+        cg_damping=0.1,
+        n_value_updates=20,
         learning_starts=5000,
         eta_mode=args.eta_mode,
         policy_update=args.policy_update,
@@ -48,7 +54,11 @@ def main() -> None:
     )
     # EvalCallback syncs the VecNormalize statistics of the training env into the eval env.
     eval_callback = EvalCallback(
-        eval_env, eval_freq=args.eval_freq, n_eval_episodes=5, log_path=str(args.output), best_model_save_path=None
+        eval_env,
+        eval_freq=max(args.eval_freq // env.num_envs, 1),
+        n_eval_episodes=5,
+        log_path=str(args.output),
+        best_model_save_path=None,
     )
     model.learn(args.timesteps, callback=eval_callback, progress_bar=False)
     model.save(args.output / "qprop_model")

@@ -33,6 +33,7 @@ ENVS = [
     "InvertedDoublePendulum-v5",
     "Pendulum-v1",
 ]
+MUJOCO_BENCHMARK_ENVS = {"Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "Reacher-v5", "Swimmer-v5", "Walker2d-v5"}
 CLASSES = {"qprop": QProp, "ppo": PPO, "trpo": TRPO}
 # Keys of an rl-zoo3 YAML entry that ExperimentManager consumes instead of passing them to the algorithm.
 ZOO_KEYS = {"n_timesteps", "normalize", "n_envs", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback", "env_kwargs"}
@@ -95,13 +96,22 @@ def test_hyperparams_cover_envs(algo):
         unknown = set(entry) - ZOO_KEYS - set(signature)
         assert not unknown, f"{algo}.yml, {env_id}: {unknown} are not {CLASSES[algo].__name__} arguments"
     if algo == "qprop":
-        for env_id in ENVS:
-            # The paper's settings (Appendix D)
-            paper = dict(gamma=0.99, gae_lambda=0.97, target_kl=0.01, qf_learning_rate=1e-3, qf_batch_size=64)
-            paper.update(qf_updates_ratio=1.0, buffer_size=1_000_000, tau=0.001, eta_mode="conservative")
-            assert {key: entries[env_id][key] for key in paper} == paper
-            assert entries[env_id]["policy_update"] == "trpo"
-            assert entries[env_id]["n_steps"] == 1000
+        trpo_entries = yaml.safe_load((hyperparams_dir() / "trpo.yml").read_text())
+        batch_keys = {"n_envs": "n_envs", "n_steps": "n_steps", "gae_lambda": "gae_lambda", "cg_max_steps": "cg_max_steps"}
+        batch_keys.update(cg_damping="cg_damping", n_value_updates="n_critic_updates")  # QProp key: TRPO key
+        for env_id in ["default", *ENVS]:
+            entry = entries[env_id]
+            # The critic's settings are the paper's everywhere (Appendix D)
+            paper = dict(gamma=0.99, target_kl=0.01, qf_learning_rate=1e-3, qf_batch_size=64, qf_updates_ratio=1.0)
+            paper.update(buffer_size=1_000_000, tau=0.001, eta_mode="conservative", policy_update="trpo")
+            assert {key: entry[key] for key in paper} == paper, env_id
+            if env_id in MUJOCO_BENCHMARK_ENVS:  # the batch, CG and value settings of TRPO's tuned entry
+                assert {key: entry[key] for key in batch_keys} == {
+                    key: trpo_entries[env_id][trpo_key] for key, trpo_key in batch_keys.items()
+                }, env_id
+            else:  # the paper's batch, QProp's defaults for the rest
+                assert entry["n_steps"] == 1000 and entry["gae_lambda"] == 0.97, env_id
+                assert entry.get("n_envs", 1) == 1 and not set(batch_keys) & set(entry) - {"n_steps", "gae_lambda"}, env_id
 
 
 def test_hyperparams_folder_is_the_source_folder():
