@@ -22,8 +22,10 @@ from torch import nn
 from sb3_qprop.qprop.policies import QNetwork
 
 
-def _linear_layers(qf: QNetwork) -> list[nn.Linear]:
-    return [module for module in [*qf.obs_net, *qf.joint_net] if isinstance(module, nn.Linear)]
+def _weights_and_biases(qf: QNetwork) -> list[th.Tensor]:
+    """:return: weight, bias of every Linear layer of the critic, in forward order"""
+    linear_layers = [module for module in [*qf.obs_net, *qf.joint_net] if isinstance(module, nn.Linear)]
+    return [tensor for layer in linear_layers for tensor in (layer.weight, layer.bias)]
 
 
 def supports_fused_update(qf: nn.Module, optimizer: th.optim.Optimizer) -> bool:
@@ -70,6 +72,8 @@ class _FlatLayers:
     def __init__(self, tensors: list[th.Tensor]):
         self.flat = th.cat([tensor.detach().reshape(-1) for tensor in tensors])
         self.views = unflatten_like(self.flat, tensors)
+        # made once: the views stay valid because every update is in place
+        self.layers = [(self.views[index].t(), self.views[index + 1]) for index in range(0, len(self.views), 2)]
 
     def write_back(self, tensors: list[th.Tensor]) -> None:
         copy_flat_into(tensors, self.flat)
@@ -94,8 +98,8 @@ class FusedCriticTrainer:
         self.qf, self.qf_target, self.optimizer = qf, qf_target, optimizer
         self.gamma, self.tau = gamma, tau
         self.action_layer = len(qf.obs_net) // 2
-        self.params = [tensor for layer in _linear_layers(qf) for tensor in (layer.weight, layer.bias)]
-        self.target_params = [tensor for layer in _linear_layers(qf_target) for tensor in (layer.weight, layer.bias)]
+        self.params = _weights_and_biases(qf)
+        self.target_params = _weights_and_biases(qf_target)
         self.online = _FlatLayers(self.params)
         self.target = _FlatLayers(self.target_params)
         self.grad_flat = th.zeros_like(self.online.flat)
@@ -112,12 +116,6 @@ class FusedCriticTrainer:
         # Adam's step count as the fused kernel (and torch.optim.Adam(fused=True)) keeps it: float32, on the device
         self.state_step = th.tensor(steps, dtype=th.float32, device=self.online.flat.device)
         self.n_layers = len(self.params) // 2
-        # (weight.T, bias) per layer, made once: views stay valid because every update is in place
-        self.online_layers = self._layers(self.online.views)
-        self.target_layers = self._layers(self.target.views)
-
-    def _layers(self, views: list[th.Tensor]) -> list[tuple[th.Tensor, th.Tensor]]:
-        return [(views[2 * index].t(), views[2 * index + 1]) for index in range(len(views) // 2)]
 
     def _forward(self, layers: list[tuple[th.Tensor, th.Tensor]], obs: th.Tensor, actions: th.Tensor, keep: bool):
         """:return: Q values (batch, 1), and if ``keep`` the input and ReLU output of every layer"""
@@ -153,9 +151,9 @@ class FusedCriticTrainer:
         :param not_done_discounts: gamma * (1 - done), shape (batch, 1)
         :return: the TD errors Q_w(s, a) - y before the step, shape (batch, 1)
         """
-        target_q, _, _ = self._forward(self.target_layers, next_observations, next_mean_actions, keep=False)
+        target_q, _, _ = self._forward(self.target.layers, next_observations, next_mean_actions, keep=False)
         target = th.addcmul(rewards, not_done_discounts, target_q)
-        q_values, inputs, outputs = self._forward(self.online_layers, observations, actions, keep=True)
+        q_values, inputs, outputs = self._forward(self.online.layers, observations, actions, keep=True)
         error = q_values - target
 
         # Backward pass of the MSE through the ReLU MLP, straight into the flat gradient.
