@@ -43,6 +43,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -286,6 +287,11 @@ def sizes_text(sizes: list[int]) -> str:
     return "B = " + ", ".join(map(str, sizes)) if sizes else "no B"
 
 
+def sizes_where(sizes: list[int], rows: list[dict], condition: Callable[[dict], bool]) -> list[int]:
+    """:return: the batch sizes whose result row (same order as ``sizes``) meets ``condition``"""
+    return [size for size, row in zip(sizes, rows, strict=True) if condition(row)]
+
+
 def reading(result: dict) -> list[str]:
     """:return: a short reading of the results, derived from the numbers (so that it says what they say)"""
     sizes = result["batch_sizes"]
@@ -294,18 +300,10 @@ def reading(result: dict) -> list[str]:
     lines = []
     for estimator in ESTIMATORS[1:]:
         rows = [by_size[str(size)][estimator] for size in sizes]
-        below = [size for size, row in zip(sizes, rows, strict=True) if row["variance_ratio_ci95"][1] < 1]
-        above = [size for size, row in zip(sizes, rows, strict=True) if row["variance_ratio_ci95"][0] > 1]
-        worse = [
-            size
-            for size, row in zip(sizes, rows, strict=True)
-            if row["cosine_diff_to_none_mean"] < -2 * row["cosine_diff_to_none_se"]
-        ]
-        better = [
-            size
-            for size, row in zip(sizes, rows, strict=True)
-            if row["cosine_diff_to_none_mean"] > 2 * row["cosine_diff_to_none_se"]
-        ]
+        below = sizes_where(sizes, rows, lambda row: row["variance_ratio_ci95"][1] < 1)
+        above = sizes_where(sizes, rows, lambda row: row["variance_ratio_ci95"][0] > 1)
+        worse = sizes_where(sizes, rows, lambda row: row["cosine_diff_to_none_mean"] < -2 * row["cosine_diff_to_none_se"])
+        better = sizes_where(sizes, rows, lambda row: row["cosine_diff_to_none_mean"] > 2 * row["cosine_diff_to_none_se"])
         ratio_text = ", ".join(
             f"{row['variance_ratio_to_none']:.3f} [{row['variance_ratio_ci95'][0]:.3f}, {row['variance_ratio_ci95'][1]:.3f}]"
             for row in rows
@@ -313,7 +311,7 @@ def reading(result: dict) -> list[str]:
         along_text = ", ".join(f"{row['along_reference_ratio_to_none']:.3f}" for row in rows)
         cos_text = ", ".join(f"{row['cosine_diff_to_none_mean']:+.4f} ± {row['cosine_diff_to_none_se']:.4f}" for row in rows)
         lines.append(
-            f"- **{estimator}** (B = {', '.join(map(str, sizes))}): total variance ratio to `none` {ratio_text} (95% paired "
+            f"- **{estimator}** ({sizes_text(sizes)}): total variance ratio to `none` {ratio_text} (95% paired "
             f"bootstrap CI); below 1 at {sizes_text(below)}, above 1 at {sizes_text(above)}. Mean component along the "
             f"reference direction, ratio to `none`: {along_text}. Cosine to the reference minus that of `none` on the same "
             f"batch: {cos_text} (± SE); more than 2 SE better at {sizes_text(better)}, worse at {sizes_text(worse)}."
@@ -334,7 +332,7 @@ def reading(result: dict) -> list[str]:
         + "; ".join(
             f"{estimator} " + ", ".join(f"{value:.3f}" for value in values) for estimator, values in scale_free.items()
         )
-        + f" (B = {', '.join(map(str, sizes))}). The TRPO step scales its direction to the KL bound, so for it only "
+        + f" ({sizes_text(sizes)}). The TRPO step scales its direction to the KL bound, so for it only "
         "the direction matters, which the cosine measures."
     )
     slopes = {
