@@ -34,6 +34,15 @@ ENVS = [
     "Pendulum-v1",
 ]
 MUJOCO_BENCHMARK_ENVS = {"Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "Reacher-v5", "Swimmer-v5", "Walker2d-v5"}
+# The batch, CG and value-function settings that qprop.yml's MuJoCo entries take from trpo.yml: QProp key -> TRPO key
+TRPO_BATCH_KEYS = {
+    "n_envs": "n_envs",
+    "n_steps": "n_steps",
+    "gae_lambda": "gae_lambda",
+    "cg_max_steps": "cg_max_steps",
+    "cg_damping": "cg_damping",
+    "n_value_updates": "n_critic_updates",
+}
 CLASSES = {"qprop": QProp, "ppo": PPO, "trpo": TRPO}
 # Keys of an rl-zoo3 YAML entry that ExperimentManager consumes instead of passing them to the algorithm.
 ZOO_KEYS = {"n_timesteps", "normalize", "n_envs", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback", "env_kwargs"}
@@ -97,8 +106,6 @@ def test_hyperparams_cover_envs(algo):
         assert not unknown, f"{algo}.yml, {env_id}: {unknown} are not {CLASSES[algo].__name__} arguments"
     if algo == "qprop":
         trpo_entries = yaml.safe_load((hyperparams_dir() / "trpo.yml").read_text())
-        batch_keys = {"n_envs": "n_envs", "n_steps": "n_steps", "gae_lambda": "gae_lambda", "cg_max_steps": "cg_max_steps"}
-        batch_keys.update(cg_damping="cg_damping", n_value_updates="n_critic_updates")  # QProp key: TRPO key
         for env_id in ["default", *ENVS]:
             entry = entries[env_id]
             # The critic's settings are the paper's everywhere (Appendix D)
@@ -106,12 +113,13 @@ def test_hyperparams_cover_envs(algo):
             paper.update(buffer_size=1_000_000, tau=0.001, eta_mode="conservative", policy_update="trpo")
             assert {key: entry[key] for key in paper} == paper, env_id
             if env_id in MUJOCO_BENCHMARK_ENVS:  # the batch, CG and value settings of TRPO's tuned entry
-                assert {key: entry[key] for key in batch_keys} == {
-                    key: trpo_entries[env_id][trpo_key] for key, trpo_key in batch_keys.items()
+                assert {key: entry[key] for key in TRPO_BATCH_KEYS} == {
+                    key: trpo_entries[env_id][trpo_key] for key, trpo_key in TRPO_BATCH_KEYS.items()
                 }, env_id
-            else:  # the paper's batch, QProp's defaults for the rest
+            else:  # the paper's batch, QProp's defaults for the CG solve and the value function
                 assert entry["n_steps"] == 1000 and entry["gae_lambda"] == 0.97, env_id
-                assert entry.get("n_envs", 1) == 1 and not set(batch_keys) & set(entry) - {"n_steps", "gae_lambda"}, env_id
+                unset = set(TRPO_BATCH_KEYS) - {"n_steps", "gae_lambda"}
+                assert not unset & set(entry), env_id
 
 
 def test_hyperparams_folder_is_the_source_folder():
