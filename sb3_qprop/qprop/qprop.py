@@ -15,7 +15,7 @@ from stable_baselines3.common.distributions import Distribution, kl_divergence
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutBufferSamples, Schedule
 from stable_baselines3.common.utils import explained_variance, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
@@ -29,12 +29,16 @@ from sb3_qprop.common.control_variate import (
     taylor_advantage,
 )
 from sb3_qprop.common.fast_critic import FusedCriticTrainer, copy_flat_into, supports_fused_update
+from sb3_qprop.common.interpolation import RunningMean, gradient_moments, interpolation_weight
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
 SelfQProp = TypeVar("SelfQProp", bound="QProp")
 
 POLICY_UPDATES = ("trpo", "adam")
 ANALYTIC_SCALINGS = ("consistent", "original")
+#: nu="auto": time segments of the batch (and groups of replay states) for tr S, and the decay of the averages
+AUTO_NU_SEGMENTS = 8
+AUTO_NU_DECAY = 0.9
 
 
 class QProp(OnPolicyAlgorithm):
@@ -94,6 +98,22 @@ class QProp(OnPolicyAlgorithm):
         control variate is off (rllab's ``min_pool_size``)
     :param tau: Polyak coefficient of the critic target, target <- (1 - tau) target + tau Q_w (paper: 0.001,
         written there as 0.999 for the kept fraction)
+    :param nu: Weight of the off-policy term (Appendix C, Eq. 17; IPG): the step follows
+        ``(1 - nu) g_onpolicy + nu g_offpolicy``, where g_onpolicy is the Q-Prop estimator above and
+        g_offpolicy = E_replay[grad_a Q_w(s, a)|_{a=mu(s)} grad mu(s)] is the deterministic policy gradient on
+        ``off_policy_batch_size`` states drawn from the replay buffer. ``0`` (default) is Q-Prop; ``1`` is a
+        deterministic policy gradient inside the trust region. **Any nu > 0 is biased**: g_offpolicy is only as good
+        as the critic's action gradient, on states the current policy may no longer visit (IPG, Theorem 1, bounds
+        the bias by the critic's error and the distance between the current and the replay policies).
+        ``"auto"`` chooses nu every iteration: the nu that maximises the expected cosine between ``nu_horizon``
+        steps of g(nu) and the true gradient, from unbiased estimates of |g*|^2, <E g_off, g*>, |E g_off|^2 and the
+        variances of both terms (time segments of the batch, groups of replay states), averaged across iterations
+        (see :mod:`sb3_qprop.common.interpolation`). Still biased: it trades bias for variance, it does not remove it.
+    :param off_policy_batch_size: Replay states per iteration for the off-policy term (used when nu != 0)
+    :param off_policy_window: Draw the replay states from the most recent ``off_policy_window`` transitions only
+        (closer to the current policy); ``None``: the whole buffer
+    :param nu_horizon: For ``nu="auto"``: the number of iterations over which the bias of the off-policy term is
+        assumed to add up while the noise of the on-policy term averages out (H above); larger trusts the critic less
     :param fused_critic: Train the critic through ``FusedCriticTrainer`` (hand-written backward pass, flat Adam), which
         computes the same updates as the autograd path several times faster; it applies to the default ReLU critic
         with Adam, other critics use autograd
@@ -141,6 +161,10 @@ class QProp(OnPolicyAlgorithm):
         buffer_size: int = 1_000_000,
         learning_starts: int = 10_000,
         tau: float = 0.001,
+        nu: float | str = 0.0,
+        off_policy_batch_size: int = 4096,
+        off_policy_window: int | None = None,
+        nu_horizon: float = 10.0,
         fused_critic: bool = True,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -176,6 +200,10 @@ class QProp(OnPolicyAlgorithm):
             buffer_size=buffer_size,
             learning_starts=learning_starts,
             tau=tau,
+            nu=nu,
+            off_policy_batch_size=off_policy_batch_size,
+            off_policy_window=off_policy_window,
+            nu_horizon=nu_horizon,
         )
         env = maybe_make_env(env, verbose)
         if env is not None:
@@ -222,6 +250,14 @@ class QProp(OnPolicyAlgorithm):
         self.buffer_size = buffer_size
         self.learning_starts = learning_starts
         self.tau = tau
+        self.nu = nu
+        self.off_policy_batch_size = off_policy_batch_size
+        self.off_policy_window = off_policy_window
+        self.nu_horizon = nu_horizon
+        # nu="auto": tr S and |b|^2 averaged across iterations, and the nu of the last iteration
+        self._nu_moments = RunningMean(AUTO_NU_DECAY)
+        self._last_nu = 0.0
+        self._estimate_replay_observations: th.Tensor | None = None  # the replay states of estimate_policy_gradient
         self.fused_critic = fused_critic
         self.replay_buffer_class = replay_buffer_class
         self.replay_buffer_kwargs = replay_buffer_kwargs or {}
@@ -458,10 +494,15 @@ class QProp(OnPolicyAlgorithm):
         signal: th.Tensor,
         eta: th.Tensor,
         analytic_scale: float,
+        nu: float = 0.0,
+        replay_observations: th.Tensor | None = None,
     ) -> tuple[th.Tensor, Distribution]:
         """
-        L(theta) = mean[ratio * l] + c * mean[eta * Q_w(s, mu_theta(s))], whose gradient at theta_old is Eq. 9
-        (times c where l was standardised).
+        L(theta) = (1 - nu) (mean[ratio * l] + c * mean[eta * Q_w(s, mu_theta(s))]) + nu * c * mean_replay[Q_w(s, mu_theta(s))]
+
+        Its gradient at theta_old is g(nu) of Eq. 17 (times c where l was standardised): the on-policy part is Eq. 9,
+        the replay part the deterministic policy gradient on the replay states. With nu = 0 the replay part is not
+        computed.
         """
         distribution = self.policy.get_distribution(observations)
         ratio = th.exp(distribution.log_prob(actions) - old_log_prob)
@@ -469,7 +510,72 @@ class QProp(OnPolicyAlgorithm):
         if bool((eta != 0).any()):
             mean_actions = distribution.distribution.mean  # type: ignore[attr-defined]
             objective = objective + analytic_scale * (eta * self.policy.qf(observations, mean_actions)).mean()
+        if nu > 0:
+            assert replay_observations is not None
+            objective = (1 - nu) * objective + nu * self._off_policy_objective(replay_observations, analytic_scale)
         return objective, distribution
+
+    def _off_policy_objective(self, replay_observations: th.Tensor, analytic_scale: float) -> th.Tensor:
+        """c * mean_replay[Q_w(s, mu_theta(s))], whose gradient is the off-policy term of Eq. 17 (times c)"""
+        return analytic_scale * self.policy.qf(replay_observations, self.policy.mean_actions(replay_observations)).mean()
+
+    def _replay_observations(self) -> th.Tensor:
+        """
+        ``off_policy_batch_size`` states from the replay buffer, normalised with the current VecNormalize statistics:
+        from the whole buffer, or from its ``off_policy_window`` most recent transitions.
+        """
+        assert self.replay_buffer is not None
+        buffer, env = self.replay_buffer, self._vec_normalize_env
+        if self.off_policy_window is None:
+            return buffer.sample(self.off_policy_batch_size, env=env).observations.float()
+        rows = min(buffer.size(), max(1, self.off_policy_window // self.n_envs))
+        indices = (buffer.pos - 1 - np.random.randint(0, rows, size=self.off_policy_batch_size)) % buffer.buffer_size
+        return buffer._get_samples(indices, env=env).observations.float()
+
+    def _interpolation_weight(
+        self,
+        rollout_data: RolloutBufferSamples,
+        signal: th.Tensor,
+        eta: th.Tensor,
+        analytic_scale: float,
+        replay_observations: th.Tensor,
+        actor_params: list[nn.Parameter],
+    ) -> float:
+        """
+        The nu of this iteration: ``self.nu``, or for ``"auto"`` the nu that maximises the expected cosine of
+        ``nu_horizon`` steps of g(nu) with the true gradient (:func:`~sb3_qprop.common.interpolation.interpolation_weight`),
+        from ``AUTO_NU_SEGMENTS`` time segments of the batch (``rollout_data`` in the buffer's env-major order) and as
+        many groups of the replay states, the moments averaged across iterations.
+
+        Also logs the off-policy term's share of the gradient, |nu g_off| / (|(1 - nu) g_on| + |nu g_off|).
+        """
+        n_segments = AUTO_NU_SEGMENTS if self.nu == "auto" else 1
+        on_policy, off_policy = [], []
+        segments = th.arange(len(signal)).tensor_split(n_segments)
+        for segment, replay_group in zip(segments, replay_observations.tensor_split(n_segments), strict=True):
+            objective, _ = self._surrogate(
+                rollout_data.observations[segment],
+                rollout_data.actions[segment],
+                rollout_data.old_log_prob[segment],
+                signal[segment],
+                eta[segment],
+                analytic_scale,
+            )
+            on_policy.append(_flat_gradient(objective, actor_params))
+            off_policy.append(_flat_gradient(self._off_policy_objective(replay_group, analytic_scale), actor_params))
+        if self.nu == "auto":
+            g_on, g_off, moments = gradient_moments(th.stack(on_policy), th.stack(off_policy))
+            moments = self._nu_moments.update(moments)
+            positive = moments.true_sq > 0 and moments.off_sq > 0
+            cosine = moments.cross / np.sqrt(moments.true_sq * moments.off_sq) if positive else 0.0
+            self.logger.record("train/nu_critic_cosine", cosine)  # estimated cos(E g_off, g*)
+            self.logger.record("train/nu_noise_ratio", moments.trace_on / max(abs(moments.true_sq), 1e-30))
+            nu = interpolation_weight(moments, self.nu_horizon)
+        else:
+            (g_on,), (g_off,), nu = on_policy, off_policy, float(self.nu)
+        on_norm, off_norm = (1 - nu) * g_on.norm().item(), nu * g_off.norm().item()
+        self.logger.record("train/off_policy_share", off_norm / (on_norm + off_norm) if on_norm + off_norm > 0 else 0.0)
+        return nu
 
     def _trpo_step(
         self,
@@ -551,19 +657,39 @@ class QProp(OnPolicyAlgorithm):
 
         # 2. Policy step on the full batch.
         rollout_data = next(self.rollout_buffer.get(batch_size=None))
+        if self.nu == "auto" and self._n_qf_updates > 0:
+            # the batch in the buffer's env-major order, so that contiguous slices are time segments
+            rollout_data = self.rollout_buffer._get_samples(np.arange(self.rollout_buffer.buffer_size * self.n_envs))
         observations, actions = rollout_data.observations, rollout_data.actions
         advantages = rollout_data.advantages
         eta_mode = self.eta_mode if self._use_control_variate() else "none"
         eta, signal, scale, taylor_adv = self._policy_batch(observations, actions, advantages, eta_mode)
-        surrogate = partial(self._surrogate, observations, actions, rollout_data.old_log_prob, signal, eta, scale)
         actor_params = [param for _, param in self.policy.actor_named_parameters()]
+        # the off-policy term (Eq. 17) once the critic is trained; nu = 0 draws nothing from the replay buffer
+        nu, replay_observations = 0.0, None
+        if self.nu != 0 and self._n_qf_updates > 0:
+            replay_observations = self._replay_observations()
+            nu = self._interpolation_weight(rollout_data, signal, eta, scale, replay_observations, actor_params)
+        self._last_nu = nu
+        surrogate = partial(
+            self._surrogate, observations, actions, rollout_data.old_log_prob, signal, eta, scale, nu, replay_observations
+        )
         with th.no_grad():
             old_distribution = copy.copy(self.policy.get_distribution(observations))
+            old_replay_distribution = None
+            if replay_observations is not None:
+                old_replay_distribution = copy.copy(self.policy.get_distribution(replay_observations))
         if self.policy_update == "trpo":
             success, kl_div = self._trpo_step(actor_params, surrogate, old_distribution)
             self.logger.record("train/is_line_search_success", float(success))
         else:
             kl_div = self._adam_step(actor_params, surrogate, old_distribution, observations)
+        self.logger.record("train/nu", nu)
+        if old_replay_distribution is not None:
+            with th.no_grad():
+                new_replay_distribution = self.policy.get_distribution(replay_observations)
+                kl_replay = kl_divergence(new_replay_distribution, old_replay_distribution).mean().item()
+            self.logger.record("train/kl_divergence_replay", kl_replay)
 
         # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO).
         value_losses = []
@@ -590,7 +716,9 @@ class QProp(OnPolicyAlgorithm):
         self.logger.record("train/n_qf_updates", self._n_qf_updates, exclude="tensorboard")
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
-    def estimate_policy_gradient(self, eta_mode: str | None = None, new_batch: bool = True) -> dict[str, th.Tensor]:
+    def estimate_policy_gradient(
+        self, eta_mode: str | None = None, new_batch: bool = True, nu: float | None = None
+    ) -> dict[str, th.Tensor]:
         """
         Collect one fresh on-policy batch (``n_steps`` per env) with the current policy and return the Q-Prop
         gradient estimate (ascent direction) of the surrogate at the current parameters, using the current
@@ -603,17 +731,25 @@ class QProp(OnPolicyAlgorithm):
 
         :param eta_mode: the estimator (``"standard"``, ``"conservative"``, ``"aggressive"`` or ``"none"``);
             default: the model's ``eta_mode``
-        :param new_batch: collect a fresh batch; ``False`` reuses the batch of the previous call, so that several
-            estimators can be compared on the same data
+        :param new_batch: collect a fresh batch; ``False`` reuses the batch of the previous call (and its replay
+            states), so that several estimators can be compared on the same data
+        :param nu: weight of the off-policy term (Eq. 17) on ``off_policy_batch_size`` fresh replay states;
+            default: the model's ``nu`` (for ``"auto"``, the nu of the last training iteration)
         :return: gradient per actor parameter, keyed by the names of ``model.policy.named_parameters()``
         """
         eta_mode = self.eta_mode if eta_mode is None else eta_mode
         if eta_mode not in ETA_MODES:
             raise ValueError(f"Unknown eta_mode {eta_mode!r}, expected one of {ETA_MODES}")
+        if nu is None:
+            nu = self._last_nu if self.nu == "auto" else float(self.nu)
+        if not (isinstance(nu, (int, float)) and 0 <= nu <= 1):
+            raise ValueError(f"nu must be a float in [0, 1], got {nu!r}")
+        if nu > 0 and (self.replay_buffer is None or self.replay_buffer.size() == 0):
+            raise ValueError("nu > 0 needs replay states: train the model first (or load a replay buffer)")
         if not new_batch:
             if not self.rollout_buffer.full:
                 raise ValueError("new_batch=False needs a batch from a previous call (or training iteration)")
-            return self._batch_policy_gradient(eta_mode)
+            return self._batch_policy_gradient(eta_mode, nu)
         if self.env is None:
             raise ValueError("estimate_policy_gradient needs an environment: pass env to the model or call set_env()")
         if self.ep_info_buffer is None or self.ep_success_buffer is None:
@@ -636,23 +772,37 @@ class QProp(OnPolicyAlgorithm):
             self.num_timesteps = num_timesteps
             if self._vec_normalize_env is not None:
                 self._vec_normalize_env.training = normalize_training  # type: ignore[assignment]
-        return self._batch_policy_gradient(eta_mode)
+        self._estimate_replay_observations = self._replay_observations() if nu > 0 else None
+        return self._batch_policy_gradient(eta_mode, nu)
 
-    def _batch_policy_gradient(self, eta_mode: str) -> dict[str, th.Tensor]:
+    def _batch_policy_gradient(self, eta_mode: str, nu: float = 0.0) -> dict[str, th.Tensor]:
         """:return: the gradient of the surrogate at the current parameters on the batch in the rollout buffer"""
+        replay_observations = None
+        if nu > 0:
+            replay_observations = self._estimate_replay_observations
+            if replay_observations is None:
+                replay_observations = self._estimate_replay_observations = self._replay_observations()
         rollout_data = next(self.rollout_buffer.get(batch_size=None))
         eta, signal, scale, _ = self._policy_batch(
             rollout_data.observations, rollout_data.actions, rollout_data.advantages, eta_mode
         )
         named_params = self.policy.actor_named_parameters()
         objective, _ = self._surrogate(
-            rollout_data.observations, rollout_data.actions, rollout_data.old_log_prob, signal, eta, scale
+            rollout_data.observations,
+            rollout_data.actions,
+            rollout_data.old_log_prob,
+            signal,
+            eta,
+            scale,
+            nu,
+            replay_observations,
         )
-        gradients = th.autograd.grad(objective, [param for _, param in named_params])
+        gradients = th.autograd.grad(objective, [param for _, param in named_params], allow_unused=True)
+        gradients = [th.zeros_like(p) if g is None else g for (_, p), g in zip(named_params, gradients, strict=True)]
         return {name: gradient.detach() for (name, _), gradient in zip(named_params, gradients, strict=True)}
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "qf_optimizer", "actor_optimizer"]
+        return [*super()._excluded_save_params(), "qf_optimizer", "actor_optimizer", "_estimate_replay_observations"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", "qf_optimizer", "actor_optimizer"], []
@@ -701,6 +851,12 @@ def critic_update(
     loss.backward()
     optimizer.step()
     return loss.detach()
+
+
+def _flat_gradient(output: th.Tensor, params: list[nn.Parameter]) -> th.Tensor:
+    """:return: d output / d params as one flat vector, with zeros for the parameters ``output`` does not use"""
+    gradients = th.autograd.grad(output, params, allow_unused=True)
+    return th.cat([(th.zeros_like(p) if g is None else g).flatten() for p, g in zip(params, gradients, strict=True)])
 
 
 def _check_finite(values: np.ndarray, what: str, num_timesteps: int) -> None:
@@ -754,6 +910,19 @@ def _check_hyperparameters(**hp: Any) -> None:
         raise ValueError(f"tau must be in (0, 1], got {hp['tau']}")
     if not 0 < hp["line_search_shrinking_factor"] < 1:
         raise ValueError(f"line_search_shrinking_factor must be in (0, 1), got {hp['line_search_shrinking_factor']}")
+    nu = hp["nu"]
+    if isinstance(nu, str):
+        if nu != "auto":
+            raise ValueError(f"nu must be a float in [0, 1] or 'auto', got {nu!r}")
+    elif isinstance(nu, bool) or not (isinstance(nu, (int, float)) and 0 <= nu <= 1):  # also refuses NaN
+        raise ValueError(f"nu must be a float in [0, 1] or 'auto', got {nu!r}")
+    if not (isinstance(hp["off_policy_batch_size"], (int, np.integer)) and hp["off_policy_batch_size"] >= 1):
+        raise ValueError(f"off_policy_batch_size must be an integer >= 1, got {hp['off_policy_batch_size']!r}")
+    window = hp["off_policy_window"]
+    if window is not None and not (isinstance(window, (int, np.integer)) and window >= 1):
+        raise ValueError(f"off_policy_window must be None or an integer >= 1, got {window!r}")
+    if not hp["nu_horizon"] > 0:
+        raise ValueError(f"nu_horizon must be positive, got {hp['nu_horizon']}")
     if hp["qf_batch_size"] > hp["buffer_size"]:
         raise ValueError(f"qf_batch_size={hp['qf_batch_size']} is larger than buffer_size={hp['buffer_size']}")
     if hp["learning_starts"] > hp["buffer_size"]:
