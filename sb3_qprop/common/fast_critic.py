@@ -3,7 +3,7 @@ A fast path for the critic update of Eq. 13 on small ReLU MLPs.
 
 At the paper's sizes (a 100-100 critic, minibatches of 64) one update is a few dozen tiny kernels, so its time goes
 into per-operation framework overhead: autograd's graph, and above all the Python of ``torch.optim.Adam.step``.
-:class:`FusedCriticTrainer` computes the same update as :func:`sb3_qprop.qprop.qprop.critic_update` followed by the
+:class:`FusedCriticTrainer` computes the same update as :func:`sb3_qprop.common.critic.critic_update` followed by the
 Polyak step (same forward pass, same gradients, Adam's formula, same target update) with:
 
 - a hand-written backward pass through the MLP (``threshold_backward`` for the ReLUs, ``out=`` into buffers);
@@ -19,7 +19,7 @@ The flat copies are made when a trainer is created and written back to the modul
 import torch as th
 from torch import nn
 
-from sb3_qprop.qprop.policies import QNetwork
+from sb3_qprop.common.critic import QNetwork
 
 
 def _weights_and_biases(qf: QNetwork) -> list[th.Tensor]:

@@ -28,6 +28,7 @@ from sb3_qprop.common.control_variate import (
     learning_signal,
     taylor_advantage,
 )
+from sb3_qprop.common.critic import critic_update
 from sb3_qprop.common.fast_critic import FusedCriticTrainer, copy_flat_into, supports_fused_update
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
@@ -674,33 +675,6 @@ class QProp(OnPolicyAlgorithm):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
-
-
-def critic_update(
-    qf: nn.Module,
-    qf_target: nn.Module,
-    optimizer: th.optim.Optimizer,
-    observations: th.Tensor,
-    actions: th.Tensor,
-    rewards: th.Tensor,
-    next_observations: th.Tensor,
-    next_mean_actions: th.Tensor,
-    dones: th.Tensor,
-    gamma: float,
-) -> th.Tensor:
-    """
-    One autograd gradient step of Eq. 13 on a minibatch: y = r + gamma (1 - done) Q_target(s', mu(s')),
-    loss = MSE(Q_w(s, a), y), then ``optimizer.step()``. Rewards and dones have shape (batch, 1).
-
-    :return: the loss, detached
-    """
-    with th.no_grad():
-        target_q = rewards.flatten() + gamma * (1.0 - dones.flatten()) * qf_target(next_observations, next_mean_actions)
-    loss = F.mse_loss(qf(observations, actions), target_q)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
-    return loss.detach()
 
 
 def _check_finite(values: np.ndarray, what: str, num_timesteps: int) -> None:

@@ -1,0 +1,86 @@
+"""The off-policy critic Q_w(s, a) of Q-Prop and its autograd update (paper Eq. 13)."""
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.preprocessing import get_action_dim, preprocess_obs
+from torch import nn
+from torch.nn import functional as F
+
+
+class QNetwork(nn.Module):
+    """
+    DDPG-style action-value network Q_w(s, a) (paper Appendix D).
+
+    The observation goes through ``net_arch[:action_layer]``; the action is concatenated to that hidden
+    representation and the result goes through ``net_arch[action_layer:]`` and a linear output.
+    The paper uses ``net_arch=[100, 100]``, ReLU, ``action_layer=1`` (action joined after the first hidden layer);
+    ``action_layer=0`` joins it at the input, as SB3's ``ContinuousCritic`` does.
+
+    :param observation_space: Observation space (Box)
+    :param action_space: Action space (Box)
+    :param net_arch: Hidden layer sizes
+    :param activation_fn: Activation function after every hidden layer
+    :param action_layer: Index of the hidden layer whose input receives the action
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Box,
+        action_space: spaces.Box,
+        net_arch: list[int],
+        activation_fn: type[nn.Module] = nn.ReLU,
+        action_layer: int = 1,
+    ):
+        super().__init__()
+        if not 0 <= action_layer <= len(net_arch):
+            raise ValueError(f"qf_action_layer must be in [0, {len(net_arch)}] for qf_net_arch={net_arch}, got {action_layer}")
+        self.observation_space = observation_space
+        obs_dim = int(th.tensor(observation_space.shape).prod().item())
+        action_dim = get_action_dim(action_space)
+
+        obs_layers: list[nn.Module] = []
+        last_dim = obs_dim
+        for size in net_arch[:action_layer]:
+            obs_layers += [nn.Linear(last_dim, size), activation_fn()]
+            last_dim = size
+        joint_layers: list[nn.Module] = []
+        last_dim += action_dim
+        for size in net_arch[action_layer:]:
+            joint_layers += [nn.Linear(last_dim, size), activation_fn()]
+            last_dim = size
+        joint_layers.append(nn.Linear(last_dim, 1))
+        self.obs_net = nn.Sequential(*obs_layers)
+        self.joint_net = nn.Sequential(*joint_layers)
+
+    def forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """:return: Q_w(s, a), shape (batch,)"""
+        features = preprocess_obs(obs, self.observation_space).flatten(start_dim=1)
+        hidden = self.obs_net(features)
+        return self.joint_net(th.cat([hidden, actions], dim=1)).squeeze(-1)
+
+
+def critic_update(
+    qf: nn.Module,
+    qf_target: nn.Module,
+    optimizer: th.optim.Optimizer,
+    observations: th.Tensor,
+    actions: th.Tensor,
+    rewards: th.Tensor,
+    next_observations: th.Tensor,
+    next_mean_actions: th.Tensor,
+    dones: th.Tensor,
+    gamma: float,
+) -> th.Tensor:
+    """
+    One autograd gradient step of Eq. 13 on a minibatch: y = r + gamma (1 - done) Q_target(s', mu(s')),
+    loss = MSE(Q_w(s, a), y), then ``optimizer.step()``. Rewards and dones have shape (batch, 1).
+
+    :return: the loss, detached
+    """
+    with th.no_grad():
+        target_q = rewards.flatten() + gamma * (1.0 - dones.flatten()) * qf_target(next_observations, next_mean_actions)
+    loss = F.mse_loss(qf(observations, actions), target_q)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.detach()

@@ -1,0 +1,36 @@
+"""Module dependencies run downwards: common/ never imports the algorithm's own modules (as in sb3-contrib)."""
+
+import ast
+from pathlib import Path
+
+import sb3_qprop
+from sb3_qprop.common import critic
+from sb3_qprop.qprop import policies
+
+COMMON = Path(sb3_qprop.__file__).parent / "common"
+
+
+def _imported_modules(path: Path) -> set[str]:
+    modules = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            modules.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module is not None:
+            modules.add(node.module)
+    return modules
+
+
+def test_common_does_not_import_the_algorithm():
+    paths = sorted(COMMON.glob("*.py"))
+    assert paths
+    for path in paths:
+        upward = {
+            name
+            for name in _imported_modules(path)
+            if name.startswith("sb3_qprop.") and not name.startswith("sb3_qprop.common")
+        }
+        assert not upward, f"{path.name} imports {upward}"
+
+
+def test_qnetwork_still_importable_from_policies():
+    assert policies.QNetwork is critic.QNetwork
