@@ -18,14 +18,20 @@ are the training episodes (from the training env's Monitor) completed by that ev
 deviations are sample standard deviations (ddof=1) over seeds; with a single seed only the mean is shown. Only
 evaluations within a run's step budget count (a run may train a little past it to finish its last batch).
 
+The header's commands (run.py's and each run's zoo command) are written to be rerun from the repository root:
+``python`` for the interpreter, paths relative to the root the runs ran in (see ``rerunnable``).
+
 Example::
 
     python benchmarks/analyze.py --results benchmarks/results --out docs/benchmarks
+    python benchmarks/analyze.py --relativise docs/benchmarks/table.md  # only that rewrite, for an older report
 """
 
 import argparse
 import csv
 import json
+import re
+import shlex
 import sys
 from collections import defaultdict
 from collections.abc import Sequence
@@ -69,6 +75,70 @@ def threshold_for(env: str, overrides: dict[str, float] | None = None) -> float 
         if key in overrides:
             return overrides[key]
     return THRESHOLDS.get(name)
+
+
+#: An interpreter's file name: python, python3, python3.11.
+PYTHON_NAME = re.compile(r"python(\d+(\.\d+)*)?")
+
+
+def guess_root(words: Sequence[str]) -> str | None:
+    """
+    :param words: a command line, split
+    :return: the repository root a command of run.py ran in, taken from its first absolute path with a
+        ``benchmarks`` folder in it (the results folder, by default ``<root>/benchmarks/results``), or None. For
+        results written before run.py recorded ``root`` in result.json, and for reports written from them.
+    """
+    for word in words[1:]:
+        path = Path(word.partition("=")[2] if word.startswith("-") else word)
+        if path.is_absolute():
+            for parent in path.parents:
+                if parent.name == "benchmarks":
+                    return str(parent.parent)
+    return None
+
+
+def rerunnable(command: str, root: str | None = None) -> str:
+    """
+    :param command: a command line as run.py recorded it (``shlex``-quoted), with the absolute paths of the machine
+        that ran it, e.g. ``/venv/bin/python -m sb3_qprop.zoo train ... -f /repo/benchmarks/results/runs/NAME``
+    :param root: the repository root it ran in (default: :func:`guess_root`)
+    :return: the command as a reader runs it from the repository root: the interpreter as ``python``, the paths
+        under ``root`` (also as ``--option=PATH``) relative to it, everything else unchanged
+    """
+    words = shlex.split(command)
+    if not words:
+        return command
+    root = root or guess_root(words)
+    if PYTHON_NAME.fullmatch(Path(words[0]).name):
+        words[0] = "python"
+
+    def relative(path: str) -> str:
+        if root and Path(path).is_absolute() and Path(path).is_relative_to(root):
+            return str(Path(path).relative_to(root))
+        return path
+
+    for i, word in enumerate(words[1:], start=1):
+        option, sep, value = word.partition("=")
+        words[i] = f"{option}={relative(value)}" if word.startswith("-") and sep else relative(word)
+    return shlex.join(words)
+
+
+def result_root(result: dict[str, Any]) -> str | None:
+    """:return: the repository root a run ran in: as run.py recorded it, else guessed from its zoo command"""
+    return result.get("root") or guess_root(shlex.split(result["command"]))
+
+
+def relativise_report(text: str) -> str:
+    """
+    :return: a report analyze.py wrote before it emitted rerunnable commands, with each command line (a line that
+        starts with the absolute path of a python interpreter) rewritten by :func:`rerunnable`
+    """
+    lines = []
+    for line in text.split("\n"):
+        first = line.split(" ", 1)[0]
+        is_command = Path(first).is_absolute() and PYTHON_NAME.fullmatch(Path(first).name)
+        lines.append(rerunnable(line) if is_command else line)
+    return "\n".join(lines)
 
 
 def method_of(result: dict[str, Any]) -> str:
@@ -330,9 +400,9 @@ def header(results: list[dict[str, Any]], band: str, overrides: dict[str, float]
         )
     lines.append(f"- Total wall time: {sum(r['wall_time_s'] for r in results) / 3600:.2f} h of runs")
     lines += ["", "Runner commands:", "", "```"]
-    lines += unique([r["runner_command"] for r in results])
+    lines += unique([rerunnable(r["runner_command"], result_root(r)) for r in results])
     lines += ["```", "", "<details><summary>Per-run rl-zoo3 commands</summary>", "", "```"]
-    lines += [r["command"] for r in results]
+    lines += [rerunnable(r["command"], result_root(r)) for r in results]
     lines += ["```", "", "</details>", ""]
     return "\n".join(lines)
 
@@ -421,7 +491,21 @@ def main(argv: list[str] | None = None) -> int:
         metavar="ENV=VALUE",
         help="override or add reward thresholds (by env id or name without version, e.g. Hopper=1000)",
     )
+    parser.add_argument(
+        "--relativise",
+        nargs="+",
+        type=Path,
+        default=[],
+        metavar="REPORT",
+        help="instead of analysing: rewrite, in place, the commands of reports written by an older analyze.py "
+        "(table.md, results.md) as commands to rerun from the repository root",
+    )
     args = parser.parse_args(argv)
+    if args.relativise:
+        for path in args.relativise:
+            path.write_text(relativise_report(path.read_text()))
+            print(path)
+        return 0
     for path in analyze(args.results, args.out, args.band, dict(args.threshold)):
         print(path)
     return 0

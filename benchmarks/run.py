@@ -318,6 +318,7 @@ def collect_result(
         "command": shlex.join(command),
         "environment_variables": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
         "runner_command": shlex.join([sys.executable, *sys.argv]),
+        "root": str(ROOT),  # the zoo command's working directory: analyze.py writes its paths relative to it
         "zoo_log_dir": str(log_dir.relative_to(run_dir)),
         "versions": versions(),
         "machine": machine(),

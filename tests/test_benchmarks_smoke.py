@@ -1,6 +1,7 @@
 """Smoke test of the benchmark scripts: benchmarks/run.py on a tiny grid, resume behaviour, benchmarks/analyze.py."""
 
 import csv
+import importlib.util
 import json
 import os
 import subprocess
@@ -26,6 +27,14 @@ RUN_ARGS = [
     "--hyperparams", "qprop/n_steps:256", "qprop/learning_starts:256", "ppo/n_steps:128", "trpo/n_steps:256",
 ]  # fmt: skip
 NAMES = [f"{method}_{ENV_ID}_s0" for method in ("qprop-none", "qprop-conservative", "ppo", "trpo")]
+
+
+def load_analyze():
+    """:return: benchmarks/analyze.py as a module"""
+    spec = importlib.util.spec_from_file_location("analyze", ROOT / "benchmarks" / "analyze.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def run_script(script: str, *args: str) -> subprocess.CompletedProcess:
@@ -80,6 +89,7 @@ def test_result_files(results: Path) -> None:
         assert result["wall_time_s"] > 0
         assert f"--algo {algo} --env {ENV_ID} -n 1500 --seed 0" in result["command"]
         assert "benchmarks/run.py" in result["runner_command"]
+        assert result["root"] == str(ROOT)
         for package in ("python", "torch", "stable-baselines3", "sb3-contrib", "rl-zoo3", "gymnasium", "mujoco", "sb3-qprop"):
             assert result["versions"][package]
         assert {"platform", "cpu_model", "cpu_count"} <= set(result["machine"])
@@ -95,7 +105,10 @@ def test_analyze(results: Path, tmp_path: Path) -> None:
         assert (out / name).stat().st_size > 0, name
     table = (out / "table.md").read_text()
     assert "| Env | Threshold | Method |" in table
-    assert "Seeds: 0" in table and "1,500 env steps" in table and "benchmarks/run.py" in table
+    assert "Seeds: 0" in table and "1,500 env steps" in table
+    # Commands to rerun from the repository root (the results folder, outside it, stays absolute).
+    assert "\npython benchmarks/run.py --algos qprop ppo trpo " in table and sys.executable not in table
+    assert f"\npython -m sb3_qprop.zoo train --algo ppo --env {ENV_ID} -n 1500 --seed 0 -f {results}/runs/" in table
     # Any return crosses the threshold -100000: at the first eval (500 steps).
     # Training episodes completed by then: 2 of QProp's one env (200 steps each), none of PPO's 4 envs yet (800 steps).
     assert f"| {ENV_ID} | -100000 | qprop-none | 1 |" in table
@@ -132,3 +145,29 @@ def test_resume(results: Path) -> None:
     assert {name: (runs / name / "result.json").read_bytes() for name in NAMES if name != redo.name} == {
         name: data for name, data in before.items() if name != redo.name
     }
+
+
+def test_rerunnable_commands() -> None:
+    """Recorded commands become commands to rerun from the repository root: ``python``, relative paths."""
+    analyze = load_analyze()
+    zoo = (
+        "/work/bench-venv/bin/python -m sb3_qprop.zoo train --algo qprop --env Hopper-v5 -n 300000 "
+        "-f /work/bench/benchmarks/results_abl/runs/qprop-none_Hopper-v5_s0 --hyperparams 'eta_mode:'\"'\"'none'\"'\"''"
+    )
+    expected = (
+        "python -m sb3_qprop.zoo train --algo qprop --env Hopper-v5 -n 300000 "
+        "-f benchmarks/results_abl/runs/qprop-none_Hopper-v5_s0 --hyperparams 'eta_mode:'\"'\"'none'\"'\"''"
+    )
+    assert analyze.guess_root(zoo.split()) == "/work/bench"
+    assert analyze.rerunnable(zoo) == expected
+    assert analyze.rerunnable(zoo, "/work/bench") == expected
+    assert analyze.rerunnable("/usr/bin/python3.11 /repo/benchmarks/run.py --results=/repo/out", "/repo") == (
+        "python benchmarks/run.py --results=out"
+    )
+    runner = "/root/venv/bin/python benchmarks/run.py --seeds 0 --results /tmp/results"  # nothing under a root
+    assert analyze.rerunnable(runner) == "python benchmarks/run.py --seeds 0 --results /tmp/results"
+    report = f"# Benchmark\n\nRunner commands:\n\n```\n{runner}\n{zoo}\n```\n"
+    assert analyze.relativise_report(report) == (
+        "# Benchmark\n\nRunner commands:\n\n```\n"
+        "python benchmarks/run.py --seeds 0 --results /tmp/results\n" + expected + "\n```\n"
+    )
