@@ -34,3 +34,9 @@ def test_common_does_not_import_the_algorithm():
 
 def test_qnetwork_still_importable_from_policies():
     assert policies.QNetwork is critic.QNetwork
+
+
+def test_comments_cite_files_in_the_repository():
+    """Comments point at the README or docs/, not at design notes that the repository does not hold."""
+    for path in sorted(Path(sb3_qprop.__file__).parent.rglob("*.py")):
+        assert "DESIGN note" not in path.read_text(), path

@@ -286,10 +286,11 @@ class QProp(OnPolicyAlgorithm):
         """
         SB3's ``collect_rollouts``, which also stores every transition in the replay buffer.
 
-        The replay buffer receives what the critic's TD target needs (DESIGN notes 4-6): the unclipped sampled
-        action (as in the rollout buffer, so that E[a - mu(s)] = 0), the raw reward (before SB3 adds
-        gamma * V(terminal_obs) on truncation, and before VecNormalize), the original observations, the true
-        next observation on episode end, and a done flag that is false on time-limit truncation.
+        The replay buffer receives what the critic's TD target needs (README, "What differs from the original code,
+        and why", items 3 to 5): the unclipped sampled action (as in the rollout buffer, so that E[a - mu(s)] = 0),
+        the raw reward (before SB3 adds gamma * V(terminal_obs) on truncation, and before VecNormalize), the
+        original observations, the true next observation on episode end, and a done flag that is false on
+        time-limit truncation.
 
         :param store_transitions: add the transitions to the replay buffer (False for ``estimate_policy_gradient``)
         """
@@ -490,11 +491,9 @@ class QProp(OnPolicyAlgorithm):
         _check_finite(policy_gradient.detach().cpu().numpy(), "policy gradient", self.num_timesteps)
         grad_kl = flat_grad(kl_div, actor_params, create_graph=True, retain_graph=True)
 
-        def fisher_vector_product(vector: th.Tensor, retain_graph: bool = True) -> th.Tensor:
-            return flat_grad((grad_kl * vector).sum(), actor_params, retain_graph=retain_graph) + self.cg_damping * vector
-
-        search_direction = conjugate_gradient_solver(fisher_vector_product, policy_gradient, max_iter=self.cg_max_steps)
-        curvature = float(search_direction @ fisher_vector_product(search_direction, retain_graph=False))
+        hessian_vector_product = partial(self.hessian_vector_product, actor_params, grad_kl)
+        search_direction = conjugate_gradient_solver(hessian_vector_product, policy_gradient, max_iter=self.cg_max_steps)
+        curvature = float(search_direction @ hessian_vector_product(search_direction, retain_graph=False))
         if not (np.isfinite(curvature) and curvature > 0):
             return False, 0.0
         max_step = np.sqrt(2 * self.target_kl / curvature)
@@ -511,6 +510,24 @@ class QProp(OnPolicyAlgorithm):
                 step_fraction *= self.line_search_shrinking_factor
             copy_flat_into(actor_params, original_params)
         return False, 0.0
+
+    def hessian_vector_product(
+        self, params: list[nn.Parameter], grad_kl: th.Tensor, vector: th.Tensor, retain_graph: bool = True
+    ) -> th.Tensor:
+        """
+        The product of the Fisher information matrix (the Hessian of the KL divergence at theta_old) with a vector,
+        plus ``cg_damping * vector``: the matrix that conjugate gradient inverts in the trust-region step
+        (as in sb3-contrib's TRPO).
+
+        :param params: the parameters the Hessian is taken with respect to (the actor's)
+        :param grad_kl: flat gradient of the KL divergence between the old and the current policy, computed with
+            ``create_graph=True``
+        :param vector: the vector to multiply, flat, of the size of ``params``
+        :param retain_graph: keep the graph of ``grad_kl`` for further products
+        :return: (F + cg_damping I) vector, flat
+        """
+        jacobian_vector_product = (grad_kl * vector).sum()
+        return flat_grad(jacobian_vector_product, params, retain_graph=retain_graph) + self.cg_damping * vector
 
     def _adam_step(
         self,
@@ -543,7 +560,7 @@ class QProp(OnPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)
         assert self.replay_buffer is not None
 
-        # 1. Critic first, so that A_bar and the analytic term come from the same Q_w (DESIGN note 1).
+        # 1. Critic first, so that A_bar and the analytic term come from the same Q_w (README, "What differs...", item 1).
         qf_steps = round(self.qf_updates_ratio * self.n_steps * self.n_envs)
         if qf_steps > 0 and self.replay_buffer.size() * self.n_envs >= max(self.learning_starts, self.qf_batch_size):
             qf_loss, q_mean = self._train_critic(qf_steps)
