@@ -844,6 +844,12 @@ class QProp(OnPolicyAlgorithm):
         )
 
 
+def _flat_gradient(output: th.Tensor, params: list[nn.Parameter]) -> th.Tensor:
+    """:return: d output / d params as one flat vector, with zeros for the parameters ``output`` does not use"""
+    gradients = th.autograd.grad(output, params, allow_unused=True)
+    return th.cat([(th.zeros_like(p) if g is None else g).flatten() for p, g in zip(params, gradients, strict=True)])
+
+
 def _check_finite(values: np.ndarray, what: str, num_timesteps: int) -> None:
     if not np.all(np.isfinite(values)):
         raise ValueError(
