@@ -13,8 +13,9 @@ class QuadraticBandit(gym.Env):
     gradient is known in closed form.
     """
 
-    def __init__(self, target=(1.0, -0.5), obs_dim: int = 2):
+    def __init__(self, target=(1.0, -0.5), obs_dim: int = 2, reward_noise: float = 0.0):
         self.target = np.asarray(target, dtype=np.float32)
+        self.reward_noise = reward_noise  # std of zero-mean Gaussian noise added to the reward (J is unchanged)
         self.observation_space = spaces.Box(-1.0, 1.0, (obs_dim,), dtype=np.float32)
         self.action_space = spaces.Box(-100.0, 100.0, (len(target),), dtype=np.float32)
 
@@ -23,7 +24,7 @@ class QuadraticBandit(gym.Env):
         return np.ones(self.observation_space.shape, dtype=np.float32), {}
 
     def step(self, action):
-        reward = -float(np.sum((np.asarray(action) - self.target) ** 2))
+        reward = -float(np.sum((np.asarray(action) - self.target) ** 2)) + self.reward_noise * self.np_random.normal()
         return np.ones(self.observation_space.shape, dtype=np.float32), reward, True, False, {}
 
 

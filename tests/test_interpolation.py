@@ -1,0 +1,223 @@
+"""The interpolated estimator g(nu) (Appendix C, Eq. 17; IPG) and the automatic choice of nu."""
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_qprop import QProp
+from sb3_qprop.common.interpolation import (
+    GradientMoments,
+    RunningMean,
+    direction_cosine,
+    gradient_moments,
+    interpolation_weight,
+    mean_and_trace,
+)
+from tests.envs import QuadraticBandit
+
+BATCH = 32
+
+
+def test_mean_and_trace():
+    segments = th.tensor([[1.0, 2.0], [3.0, 2.0], [2.0, 5.0]])
+    mean, trace = mean_and_trace(segments)
+    assert th.allclose(mean, th.tensor([2.0, 3.0]))
+    # trace of the covariance of the mean: (sum of per-coordinate sample variances) / K
+    assert trace == pytest.approx((np.var([1, 3, 2], ddof=1) + np.var([2, 2, 5], ddof=1)) / 3)
+    with pytest.raises(ValueError, match="at least 2"):
+        mean_and_trace(segments[:1])
+
+
+def _moments(true_gradient, off_mean, on_noise, off_noise, n_segments=8, seed=0):
+    generator = th.Generator().manual_seed(seed)
+    dim = len(true_gradient)
+    on = true_gradient + on_noise * th.randn(n_segments, dim, generator=generator)
+    off = off_mean + off_noise * th.randn(n_segments, dim, generator=generator)
+    return gradient_moments(on, off)
+
+
+def test_moments_are_unbiased():
+    """Averaged over many draws, A, B and C estimate |g*|^2, <E g_off, g*> and |E g_off|^2."""
+    generator = th.Generator().manual_seed(1)
+    true_gradient, off_mean = th.randn(20, generator=generator), th.randn(20, generator=generator)
+    draws = np.array([_moments(true_gradient, off_mean, 1.0, 0.5, seed=seed)[2] for seed in range(2000)])
+    truth = [true_gradient.square().sum(), true_gradient @ off_mean, off_mean.square().sum()]
+    stderr = draws[:, :3].std(axis=0) / np.sqrt(len(draws))
+    assert np.all(np.abs(draws[:, :3].mean(axis=0) - np.array(truth)) < 4 * stderr)
+
+
+def test_auto_nu_synthetic():
+    """nu -> 0 for a critic whose gradient is unrelated to g*; nu -> 1 for an exact critic and a pure-noise batch."""
+    generator = th.Generator().manual_seed(2)
+    true_gradient = th.randn(50, generator=generator)
+    garbage = 3.0 * th.randn(50, generator=generator)
+    _, _, moments = _moments(true_gradient, garbage, on_noise=0.5, off_noise=0.01)
+    assert interpolation_weight(moments, horizon=10) < 0.05
+    # an exact critic (its gradient is g*, at a tenth of the scale) and an on-policy batch that is nearly pure noise:
+    # the noise of g_on is 12 times |g*|^2 (sum over the 50 coordinates of (10 / sqrt(8))^2, against |g*|^2 ~ 50)
+    _, _, moments = _moments(true_gradient, 0.1 * true_gradient, on_noise=10.0, off_noise=1e-3)
+    assert moments.trace_on > 10 * true_gradient.square().sum()
+    assert interpolation_weight(moments, horizon=10) > 0.95
+    # the rule is scale-free: the best direction does not change when g_off is scaled
+    _, _, moments = _moments(true_gradient, 0.5 * true_gradient + 0.5 * garbage, on_noise=2.0, off_noise=0.1)
+    best = {}
+    for scale in (1.0, 0.01):
+        scaled = GradientMoments(
+            moments.true_sq, scale * moments.cross, scale**2 * moments.off_sq, moments.trace_on, scale**2 * moments.trace_off
+        )
+        best[scale] = direction_cosine(th.tensor(interpolation_weight(scaled, 10.0)), scaled, 10.0).item()
+    assert best[1.0] == pytest.approx(best[0.01], rel=1e-3)
+
+
+def test_horizon_trusts_the_critic_less():
+    generator = th.Generator().manual_seed(3)
+    true_gradient = th.randn(50, generator=generator)
+    off_mean = true_gradient + 0.5 * th.randn(50, generator=generator)  # a biased critic
+    _, _, moments = _moments(true_gradient, off_mean, on_noise=2.0, off_noise=0.05)
+    weights = [interpolation_weight(moments, horizon) for horizon in (1.0, 10.0, 100.0)]
+    assert weights[0] > weights[1] > weights[2]
+
+
+def test_running_mean():
+    average = RunningMean(0.5)
+    first = GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0)
+    assert average.update(first) == first  # bias-corrected: the first value as it is
+    second = average.update(GradientMoments(3.0, 2.0, 3.0, 4.0, 5.0))
+    assert second.true_sq == pytest.approx((0.25 * 1 + 0.5 * 3) / 0.75)
+    with pytest.raises(ValueError, match="decay"):
+        RunningMean(1.0)
+
+
+def _bandit_model(**kwargs) -> QProp:
+    kwargs = {"off_policy_batch_size": 64, **kwargs}
+    return QProp(
+        "MlpPolicy",
+        QuadraticBandit(),
+        n_steps=BATCH,
+        eta_mode="standard",
+        learning_starts=BATCH,
+        policy_kwargs=dict(net_arch=dict(pi=[8], vf=[8]), qf_net_arch=[32, 32]),
+        seed=0,
+        **kwargs,
+    )
+
+
+def test_nu_zero_is_qprop(monkeypatch):
+    """nu = 0 is the Q-Prop estimator: it never draws replay states, and the off-policy settings change nothing."""
+    reference = _bandit_model(nu=0.0).learn(4 * BATCH)
+    model = _bandit_model(nu=0.0, off_policy_batch_size=7, off_policy_window=3)
+
+    def fail():
+        raise AssertionError("nu = 0 drew replay states")
+
+    monkeypatch.setattr(model, "_replay_observations", fail)
+    model.learn(4 * BATCH)
+    for (name, expected), (_, actual) in zip(
+        reference.policy.state_dict().items(), model.policy.state_dict().items(), strict=True
+    ):
+        assert th.equal(expected, actual), name
+
+
+def test_nu_one_is_the_deterministic_policy_gradient(monkeypatch):
+    """nu = 1: log_std gets no gradient, and the mean network's gradient is mean_s[grad_a Q(s, mu(s)) s^T]."""
+    model = QProp(
+        "MlpPolicy",
+        QuadraticBandit(obs_dim=3),
+        n_steps=BATCH,
+        learning_starts=BATCH,
+        normalize_advantage=False,  # analytic scale c = 1
+        nu=1.0,
+        policy_kwargs=dict(net_arch=dict(pi=[], vf=[8]), qf_net_arch=[16, 16]),  # mu(s) = W s + b
+        seed=0,
+    )
+    model.learn(2 * BATCH)
+    replay_states = th.randn(50, 3, generator=th.Generator().manual_seed(0))
+    monkeypatch.setattr(model, "_replay_observations", lambda: replay_states)
+    gradient = model.estimate_policy_gradient()
+    assert th.count_nonzero(gradient["log_std"]) == 0
+    # by hand: mu(s) = W s + b, so d/dW mean_s Q(s, mu(s)) = mean_s grad_a Q(s, mu(s)) s^T
+    weight, bias = model.policy.action_net.weight.detach(), model.policy.action_net.bias.detach()
+    mean_actions = (replay_states @ weight.T + bias).requires_grad_(True)
+    action_gradient = th.autograd.grad(model.policy.qf(replay_states, mean_actions).sum(), mean_actions)[0]
+    assert th.allclose(gradient["action_net.weight"], action_gradient.T @ replay_states / 50, atol=1e-6)
+    assert th.allclose(gradient["action_net.bias"], action_gradient.mean(dim=0), atol=1e-6)
+
+
+def test_nu_interpolates():
+    """g(nu) = (1 - nu) g(0) + nu g(1) on the same batch and replay states."""
+    model = _bandit_model(nu=0.5).learn(2 * BATCH)
+    g_half = model.estimate_policy_gradient()
+    g_on = model.estimate_policy_gradient(nu=0.0, new_batch=False)
+    g_off = model.estimate_policy_gradient(nu=1.0, new_batch=False)
+    for name, value in g_half.items():
+        assert th.allclose(value, 0.5 * g_on[name] + 0.5 * g_off[name], rtol=1e-4, atol=1e-6), name
+
+
+def _fit_bandit_critic(reward_noise: float) -> QProp:
+    """A critic fitted to the bandit's expected reward (as in test_estimator), the policy kept near its start."""
+    model = QProp(
+        "MlpPolicy",
+        QuadraticBandit(target=(3.0, -2.0), reward_noise=reward_noise),
+        n_steps=BATCH,
+        eta_mode="none",
+        learning_starts=BATCH,
+        policy_kwargs=dict(net_arch=dict(pi=[8], vf=[8]), qf_net_arch=[32, 32]),
+        qf_updates_ratio=8.0,
+        qf_learning_rate=1e-2,
+        learning_rate=0.05,
+        n_value_updates=20,
+        target_kl=1e-5,
+        off_policy_batch_size=256,
+        seed=1,
+    )
+    return model.learn(2000)
+
+
+def test_auto_nu_on_the_bandit():
+    """
+    A one-step bandit whose reward carries noise of std 10: the likelihood-ratio estimate is nearly pure noise,
+    while the critic, fitted to the expected reward, is nearly exact; nu="auto" rises towards 1. With the critic
+    replaced by a random, steep one, nu falls to 0.
+    """
+    model = _fit_bandit_critic(reward_noise=10.0)
+    obs = th.ones(1, 2)
+    mean = model.policy.mean_actions(obs).detach().requires_grad_(True)
+    action_gradient = th.autograd.grad(model.policy.qf(obs, mean).sum(), mean)[0]
+    true_action_gradient = -2 * (mean.detach() - th.tensor([3.0, -2.0]))
+    assert th.nn.functional.cosine_similarity(action_gradient, true_action_gradient).item() > 0.9
+    model.nu = "auto"
+    model.learn(10 * BATCH, reset_num_timesteps=False)
+    assert model._last_nu > 0.8
+
+    model.qf_updates_ratio = 0.0  # no more critic training: the random critic stays
+    model._nu_moments = RunningMean(0.9)
+    with th.no_grad():
+        for param in model.policy.qf.parameters():
+            param.copy_(3.0 * th.randn_like(param))
+    model.learn(10 * BATCH, reset_num_timesteps=False)
+    assert model._last_nu < 0.2
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(nu=-0.1), "nu must be"),
+        (dict(nu=1.5), "nu must be"),
+        (dict(nu=float("nan")), "nu must be"),
+        (dict(nu="fast"), "nu must be"),
+        (dict(nu=True), "nu must be"),
+        (dict(off_policy_batch_size=0), "off_policy_batch_size"),
+        (dict(off_policy_batch_size=2.5), "off_policy_batch_size"),
+        (dict(off_policy_window=0), "off_policy_window"),
+        (dict(nu_horizon=0.0), "nu_horizon"),
+    ],
+)
+def test_bad_interpolation_parameters(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        QProp("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+def test_nu_needs_replay_states():
+    model = _bandit_model()
+    with pytest.raises(ValueError, match="replay states"):
+        model.estimate_policy_gradient(nu=0.5)
