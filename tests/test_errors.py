@@ -4,6 +4,7 @@ import gymnasium as gym
 import pytest
 import torch as th
 from gymnasium.wrappers import TimeLimit
+from stable_baselines3.common.policies import ActorCriticPolicy
 
 from sb3_qprop import QProp
 from tests.envs import NaNEnv
@@ -51,6 +52,29 @@ def test_dict_observations_refused():
 def test_bad_hyperparameters(kwargs, message):
     with pytest.raises(ValueError, match=message):
         QProp("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+class PlainActorCriticPolicy(ActorCriticPolicy):
+    """A policy without Q-Prop's critic."""
+
+
+@pytest.mark.parametrize("policy", [ActorCriticPolicy, PlainActorCriticPolicy])
+def test_policy_without_critic_refused(policy):
+    with pytest.raises(TypeError, match=r"QProp needs a QPropPolicy.*got .*ActorCriticPolicy"):
+        QProp(policy, "Pendulum-v1")
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error"),
+    [(dict(tau=0.0), ValueError), (dict(eta_mode="adaptive"), ValueError), (dict(policy=ActorCriticPolicy), TypeError)],
+)
+def test_checks_run_before_the_env_is_made(monkeypatch, kwargs, error):
+    def make(*args, **kwargs):
+        raise AssertionError("the env was made before the hyperparameters were checked")
+
+    monkeypatch.setattr(gym, "make", make)
+    with pytest.raises(error):
+        QProp(**{"policy": "MlpPolicy", "env": "Pendulum-v1", **kwargs})
 
 
 @pytest.mark.parametrize("where", ["obs", "reward"])

@@ -155,32 +155,39 @@ class QProp(OnPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        _check_hyperparameters(
-            n_steps=n_steps,
-            batch_size=batch_size,
-            n_value_updates=n_value_updates,
-            gamma=gamma,
-            gae_lambda=gae_lambda,
-            eta_mode=eta_mode,
-            policy_update=policy_update,
-            target_kl=target_kl,
-            cg_max_steps=cg_max_steps,
-            cg_damping=cg_damping,
-            line_search_shrinking_factor=line_search_shrinking_factor,
-            line_search_max_iter=line_search_max_iter,
-            policy_learning_rate=policy_learning_rate,
-            policy_gradient_steps=policy_gradient_steps,
-            analytic_scaling=analytic_scaling,
-            qf_learning_rate=qf_learning_rate,
-            qf_batch_size=qf_batch_size,
-            qf_updates_ratio=qf_updates_ratio,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            tau=tau,
-        )
+        # QProp's hyperparameters, checked by _check_hyperparameters() before the env or any network is built.
+        # n_steps, gamma and gae_lambda are checked too; OnPolicyAlgorithm sets them again to the same values.
+        self.n_steps = n_steps
+        self.batch_size = batch_size
+        self.n_value_updates = n_value_updates
+        self.gamma = gamma
+        self.gae_lambda = gae_lambda
+        self.eta_mode = eta_mode
+        self.policy_update = policy_update
+        self.target_kl = target_kl
+        self.cg_max_steps = cg_max_steps
+        self.cg_damping = cg_damping
+        self.line_search_shrinking_factor = line_search_shrinking_factor
+        self.line_search_max_iter = line_search_max_iter
+        self.policy_learning_rate = policy_learning_rate
+        self.policy_gradient_steps = policy_gradient_steps
+        self.normalize_advantage = normalize_advantage
+        self.analytic_scaling = analytic_scaling
+        self.qf_learning_rate = qf_learning_rate
+        self.qf_batch_size = qf_batch_size
+        self.qf_updates_ratio = qf_updates_ratio
+        self.buffer_size = buffer_size
+        self.learning_starts = learning_starts
+        self.tau = tau
+        self.fused_critic = fused_critic
+        self.replay_buffer_class = replay_buffer_class
+        self.replay_buffer_kwargs = replay_buffer_kwargs or {}
+        self._check_hyperparameters()
+        self._check_policy_class(policy)
         env = maybe_make_env(env, verbose)
         if env is not None:
             _check_spaces(env.observation_space, env.action_space)
+
         super().__init__(
             policy,
             env,
@@ -204,28 +211,6 @@ class QProp(OnPolicyAlgorithm):
             _init_setup_model=False,
             supported_action_spaces=(spaces.Box,),
         )
-        self.batch_size = batch_size
-        self.n_value_updates = n_value_updates
-        self.eta_mode = eta_mode
-        self.policy_update = policy_update
-        self.target_kl = target_kl
-        self.cg_max_steps = cg_max_steps
-        self.cg_damping = cg_damping
-        self.line_search_shrinking_factor = line_search_shrinking_factor
-        self.line_search_max_iter = line_search_max_iter
-        self.policy_learning_rate = policy_learning_rate
-        self.policy_gradient_steps = policy_gradient_steps
-        self.normalize_advantage = normalize_advantage
-        self.analytic_scaling = analytic_scaling
-        self.qf_learning_rate = qf_learning_rate
-        self.qf_batch_size = qf_batch_size
-        self.qf_updates_ratio = qf_updates_ratio
-        self.buffer_size = buffer_size
-        self.learning_starts = learning_starts
-        self.tau = tau
-        self.fused_critic = fused_critic
-        self.replay_buffer_class = replay_buffer_class
-        self.replay_buffer_kwargs = replay_buffer_kwargs or {}
         self.replay_buffer = None
         self._n_qf_updates = 0
 
@@ -237,6 +222,53 @@ class QProp(OnPolicyAlgorithm):
 
         if _init_setup_model:
             self._setup_model()
+
+    def _check_hyperparameters(self) -> None:
+        """Raise a ValueError naming the first bad hyperparameter."""
+        choices = {"eta_mode": ETA_MODES, "policy_update": POLICY_UPDATES, "analytic_scaling": ANALYTIC_SCALINGS}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"Unknown {name} {getattr(self, name)!r}, expected one of {allowed}")
+        positive = [
+            "n_steps",
+            "batch_size",
+            "target_kl",
+            "cg_max_steps",
+            "line_search_max_iter",
+            "policy_learning_rate",
+            "policy_gradient_steps",
+            "qf_learning_rate",
+            "qf_batch_size",
+            "buffer_size",
+        ]
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("n_value_updates", "cg_damping", "qf_updates_ratio", "learning_starts"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        if not 0 < self.line_search_shrinking_factor < 1:
+            raise ValueError(f"line_search_shrinking_factor must be in (0, 1), got {self.line_search_shrinking_factor}")
+        if self.qf_batch_size > self.buffer_size:
+            raise ValueError(f"qf_batch_size={self.qf_batch_size} is larger than buffer_size={self.buffer_size}")
+        if self.learning_starts > self.buffer_size:
+            raise ValueError(
+                f"learning_starts={self.learning_starts} exceeds buffer_size={self.buffer_size}: the critic would never train"
+            )
+
+    def _check_policy_class(self, policy: str | type[BasePolicy]) -> None:
+        """Raise a TypeError unless ``policy`` is (or names) a ``QPropPolicy``: Q-Prop needs its critic ``qf``."""
+        policy_class = self._get_policy_from_name(policy) if isinstance(policy, str) else policy
+        if not (isinstance(policy_class, type) and issubclass(policy_class, QPropPolicy)):
+            raise TypeError(
+                f"QProp needs a QPropPolicy (or a subclass of it), got {policy_class!r}: the policy must also hold "
+                "the off-policy critic qf and its target. Subclass sb3_qprop.QPropPolicy instead of ActorCriticPolicy."
+            )
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -711,43 +743,3 @@ def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -
         )
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(f"QProp supports Box observation spaces only, got {observation_space}")
-
-
-def _check_hyperparameters(**hp: Any) -> None:
-    """Raise a ValueError naming the first bad hyperparameter."""
-    choices = {"eta_mode": ETA_MODES, "policy_update": POLICY_UPDATES, "analytic_scaling": ANALYTIC_SCALINGS}
-    for name, allowed in choices.items():
-        if hp[name] not in allowed:
-            raise ValueError(f"Unknown {name} {hp[name]!r}, expected one of {allowed}")
-    positive = [
-        "n_steps",
-        "batch_size",
-        "target_kl",
-        "cg_max_steps",
-        "line_search_max_iter",
-        "policy_learning_rate",
-        "policy_gradient_steps",
-        "qf_learning_rate",
-        "qf_batch_size",
-        "buffer_size",
-    ]
-    for name in positive:
-        if not hp[name] > 0:
-            raise ValueError(f"{name} must be positive, got {hp[name]}")
-    non_negative = ["n_value_updates", "cg_damping", "qf_updates_ratio", "learning_starts"]
-    for name in non_negative:
-        if not hp[name] >= 0:
-            raise ValueError(f"{name} must be non-negative, got {hp[name]}")
-    for name in ("gamma", "gae_lambda"):
-        if not 0 <= hp[name] <= 1:
-            raise ValueError(f"{name} must be in [0, 1], got {hp[name]}")
-    if not 0 < hp["tau"] <= 1:
-        raise ValueError(f"tau must be in (0, 1], got {hp['tau']}")
-    if not 0 < hp["line_search_shrinking_factor"] < 1:
-        raise ValueError(f"line_search_shrinking_factor must be in (0, 1), got {hp['line_search_shrinking_factor']}")
-    if hp["qf_batch_size"] > hp["buffer_size"]:
-        raise ValueError(f"qf_batch_size={hp['qf_batch_size']} is larger than buffer_size={hp['buffer_size']}")
-    if hp["learning_starts"] > hp["buffer_size"]:
-        raise ValueError(
-            f"learning_starts={hp['learning_starts']} exceeds buffer_size={hp['buffer_size']}: the critic would never train"
-        )
