@@ -59,6 +59,35 @@ class QNetwork(nn.Module):
         return self.joint_net(th.cat([hidden, actions], dim=1)).squeeze(-1)
 
 
+def ensemble_critic_update(
+    qfs: list[nn.Module],
+    qf_targets: list[nn.Module],
+    optimizer: th.optim.Optimizer,
+    observations: th.Tensor,
+    actions: th.Tensor,
+    rewards: th.Tensor,
+    next_observations: th.Tensor,
+    next_actions: th.Tensor,
+    not_done_discounts: th.Tensor,
+) -> th.Tensor:
+    """
+    One autograd step of TD3's clipped double-Q learning (Fujimoto et al., 2018) for several critics:
+    y = r + discount (1 - done) min_i Q_target_i(s', a'), and the sum of the critics' MSEs to that one target.
+
+    :param rewards: shape (batch, 1)
+    :param not_done_discounts: discount * (1 - done), shape (batch, 1)
+    :return: the loss of the first critic (the one the policy uses), detached
+    """
+    with th.no_grad():
+        next_q = th.stack([qf_target(next_observations, next_actions) for qf_target in qf_targets]).amin(dim=0)
+        target_q = rewards.flatten() + not_done_discounts.flatten() * next_q
+    losses = [F.mse_loss(qf(observations, actions), target_q) for qf in qfs]
+    optimizer.zero_grad(set_to_none=True)
+    th.stack(losses).sum().backward()
+    optimizer.step()
+    return losses[0].detach()
+
+
 def critic_update(
     qf: nn.Module,
     qf_target: nn.Module,

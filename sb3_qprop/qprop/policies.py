@@ -30,6 +30,8 @@ class QPropPolicy(ActorCriticPolicy):
     :param qf_net_arch: Hidden layer sizes of the critic Q_w
     :param qf_activation_fn: Activation of the critic's hidden layers
     :param qf_action_layer: Hidden layer of the critic whose input receives the action (0 = the input)
+    :param n_critics: Number of critics. With 2 (TD3's clipped double-Q), all are trained on the minimum of their
+        targets, which counters the overestimation of a single critic; the policy step uses the first (``qf``).
     The remaining parameters are those of ``stable_baselines3.common.policies.ActorCriticPolicy``.
     """
 
@@ -44,8 +46,12 @@ class QPropPolicy(ActorCriticPolicy):
         qf_net_arch: list[int] | None = None,
         qf_activation_fn: type[nn.Module] = nn.ReLU,
         qf_action_layer: int = 1,
+        n_critics: int = 1,
         **kwargs: Any,
     ):
+        if not (isinstance(n_critics, int) and n_critics >= 1):
+            raise ValueError(f"n_critics must be an integer >= 1, got {n_critics!r}")
+        self.n_critics = n_critics
         if net_arch is None:
             net_arch = dict(pi=[100, 50, 25], vf=[100, 100])
         self.qf_net_arch = [100, 100] if qf_net_arch is None else list(qf_net_arch)
@@ -64,6 +70,14 @@ class QPropPolicy(ActorCriticPolicy):
         )
         self.qf_target = copy.deepcopy(self.qf)
         self.qf_target.requires_grad_(False)
+        # TD3's clipped double-Q: n_critics - 1 more critics, trained on the same (minimum) target; the policy's
+        # terms (A_bar, the analytic and the off-policy term) use qf alone. Empty for n_critics = 1.
+        self.qf_twins = nn.ModuleList(
+            QNetwork(self.observation_space, self.action_space, self.qf_net_arch, self.qf_activation_fn, self.qf_action_layer)
+            for _ in range(self.n_critics - 1)
+        )
+        self.qf_twin_targets = copy.deepcopy(self.qf_twins)
+        self.qf_twin_targets.requires_grad_(False)
         # Rebuild the SB3 optimizer over the value function only (it must not touch the actor or Q_w).
         self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
             self.value_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
@@ -95,12 +109,22 @@ class QPropPolicy(ActorCriticPolicy):
             qf_net_arch=self.qf_net_arch,
             qf_activation_fn=self.qf_activation_fn,
             qf_action_layer=self.qf_action_layer,
+            n_critics=self.n_critics,
         )
         return data
 
     def set_training_mode(self, mode: bool) -> None:
         super().set_training_mode(mode)
         self.qf_target.train(False)
+        self.qf_twin_targets.train(False)
+
+    def q_networks(self) -> list[QNetwork]:
+        """:return: the critics: ``qf`` (used by the policy step) and its twins"""
+        return [self.qf, *self.qf_twins]  # type: ignore[list-item]
+
+    def q_target_networks(self) -> list[QNetwork]:
+        """:return: the target networks of :meth:`q_networks`, in the same order"""
+        return [self.qf_target, *self.qf_twin_targets]  # type: ignore[list-item]
 
 
 MlpPolicy = QPropPolicy

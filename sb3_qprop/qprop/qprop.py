@@ -28,7 +28,7 @@ from sb3_qprop.common.control_variate import (
     learning_signal,
     taylor_advantage,
 )
-from sb3_qprop.common.critic import critic_update
+from sb3_qprop.common.critic import critic_update, ensemble_critic_update
 from sb3_qprop.common.fast_critic import FusedCriticTrainer, copy_flat_into, supports_fused_update
 from sb3_qprop.common.interpolation import RunningMean, gradient_moments, interpolation_weight
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
@@ -99,6 +99,9 @@ class QProp(OnPolicyAlgorithm):
         control variate is off (rllab's ``min_pool_size``)
     :param tau: Polyak coefficient of the critic target, target <- (1 - tau) target + tau Q_w (paper: 0.001,
         written there as 0.999 for the kept fraction)
+    :param target_policy_noise: TD3's target policy smoothing: std of the Gaussian noise added to mu(s') in the
+        critic's target, in units of the action space's half-range (TD3: 0.2); 0 (default, the paper) adds none
+    :param target_noise_clip: the noise is clipped to +-``target_noise_clip`` half-ranges (TD3: 0.5)
     :param nu: Weight of the off-policy term (Appendix C, Eq. 17; IPG): the step follows
         ``(1 - nu) g_onpolicy + nu g_offpolicy``, where g_onpolicy is the Q-Prop estimator above and
         g_offpolicy = E_replay[grad_a Q_w(s, a)|_{a=mu(s)} grad mu(s)] is the deterministic policy gradient on
@@ -124,7 +127,8 @@ class QProp(OnPolicyAlgorithm):
     :param rollout_buffer_kwargs: Keyword arguments to pass to the rollout buffer on creation
     :param stats_window_size: Window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
-    :param policy_kwargs: Arguments of the policy, e.g. ``net_arch``, ``qf_net_arch``, ``qf_action_layer``
+    :param policy_kwargs: Arguments of the policy, e.g. ``net_arch``, ``qf_net_arch``, ``qf_action_layer``,
+        ``n_critics`` (2 for TD3's clipped double-Q)
     :param verbose: the verbosity level: 0 no output, 1 info, 2 debug
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run.
@@ -162,6 +166,8 @@ class QProp(OnPolicyAlgorithm):
         buffer_size: int = 1_000_000,
         learning_starts: int = 10_000,
         tau: float = 0.001,
+        target_policy_noise: float = 0.0,
+        target_noise_clip: float = 0.5,
         nu: float | str = 0.0,
         off_policy_batch_size: int = 4096,
         off_policy_window: int | None = None,
@@ -203,6 +209,8 @@ class QProp(OnPolicyAlgorithm):
         self.buffer_size = buffer_size
         self.learning_starts = learning_starts
         self.tau = tau
+        self.target_policy_noise = target_policy_noise
+        self.target_noise_clip = target_noise_clip
         self.nu = nu
         self.off_policy_batch_size = off_policy_batch_size
         self.off_policy_window = off_policy_window
@@ -277,7 +285,14 @@ class QProp(OnPolicyAlgorithm):
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("n_value_updates", "cg_damping", "qf_updates_ratio", "learning_starts"):
+        for name in (
+            "n_value_updates",
+            "cg_damping",
+            "qf_updates_ratio",
+            "learning_starts",
+            "target_policy_noise",
+            "target_noise_clip",
+        ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
         for name in ("gamma", "gae_lambda"):
@@ -315,7 +330,8 @@ class QProp(OnPolicyAlgorithm):
     def _setup_model(self) -> None:
         super()._setup_model()
         # Fused Adam: one kernel per step instead of a Python loop over parameters (much faster for small nets).
-        self.qf_optimizer = th.optim.Adam(self.policy.qf.parameters(), lr=self.qf_learning_rate, fused=True)
+        qf_params = [param for qf in self.policy.q_networks() for param in qf.parameters()]
+        self.qf_optimizer = th.optim.Adam(qf_params, lr=self.qf_learning_rate, fused=True)
         actor_params = [param for _, param in self.policy.actor_named_parameters()]
         self.actor_optimizer = th.optim.Adam(actor_params, lr=self.policy_learning_rate, fused=True)
         # The replay buffer is allocated when learning starts (``_setup_learn``), so that loading a
@@ -459,10 +475,12 @@ class QProp(OnPolicyAlgorithm):
         """
         assert self.replay_buffer is not None
         qf, qf_target = self.policy.qf, self.policy.qf_target
+        qfs, qf_targets = self.policy.q_networks(), self.policy.q_target_networks()
         trainer = None
-        if self.fused_critic and supports_fused_update(qf, self.qf_optimizer):
+        if self.fused_critic and len(qfs) == 1 and supports_fused_update(qf, self.qf_optimizer):
             trainer = FusedCriticTrainer(qf, qf_target, self.qf_optimizer, self.gamma, self.tau)
-        qf_params, qf_target_params = list(qf.parameters()), list(qf_target.parameters())
+        qf_params = [param for network in qfs for param in network.parameters()]
+        qf_target_params = [param for network in qf_targets for param in network.parameters()]
         losses, td_errors = [], []
         # Bound the memory of one chunk to about 64k transitions.
         chunk_steps = max(1, 65_536 // self.qf_batch_size)
@@ -476,6 +494,8 @@ class QProp(OnPolicyAlgorithm):
             with th.no_grad():
                 # in pieces of 1024 states, whose activations stay in cache (faster than one pass over the chunk)
                 next_mean_actions = th.cat([self.policy.mean_actions(piece) for piece in next_observations.split(1024)])
+                if self.target_policy_noise > 0:
+                    next_mean_actions += self._target_policy_noise(next_mean_actions)
                 not_done_discounts = self.gamma * (1.0 - dones)
             columns = (observations, actions, rewards, next_observations, next_mean_actions, not_done_discounts, dones)
             # the minibatches as views, made by one unbind per column
@@ -484,6 +504,10 @@ class QProp(OnPolicyAlgorithm):
             ):
                 if trainer is not None:
                     td_errors.append(trainer(*minibatch, not_done_discount))
+                elif len(qfs) > 1:
+                    loss = ensemble_critic_update(qfs, qf_targets, self.qf_optimizer, *minibatch, not_done_discount)
+                    th._foreach_lerp_(qf_target_params, qf_params, self.tau)
+                    losses.append(loss)
                 else:
                     loss = critic_update(qf, qf_target, self.qf_optimizer, *minibatch, done, self.gamma)
                     # Polyak update in place, one fused call: target <- target + tau (online - target)
@@ -501,6 +525,12 @@ class QProp(OnPolicyAlgorithm):
         with th.no_grad():
             q_mean = qf(observations[:1024], actions[:1024]).mean().item()
         return mean_loss, q_mean
+
+    def _target_policy_noise(self, actions: th.Tensor) -> th.Tensor:
+        """TD3's target policy smoothing: clip(N(0, sigma), -c, c), in units of the action space's half-range."""
+        low, high = (th.as_tensor(bound, dtype=actions.dtype) for bound in (self.action_space.low, self.action_space.high))
+        noise = (th.randn_like(actions) * self.target_policy_noise).clamp(-self.target_noise_clip, self.target_noise_clip)
+        return noise * (high - low) / 2
 
     # ------------------------------------------------------------------ policy step (Eq. 9)
 
