@@ -66,3 +66,36 @@ def test_same_seed_same_results(policy_update):
     assert all(th.equal(first[name], second[name]) for name in first)
     third = QProp("MlpPolicy", "Pendulum-v1", seed=4, **SMALL).learn(256)
     assert not all(th.equal(first[name], value) for name, value in _params(third).items())
+
+
+def test_save_load_interpolation_and_twin_critics(tmp_path):
+    """nu='auto' (with its averaged moments), the off-policy settings and TD3's critic options survive save/load."""
+    kwargs = dict(
+        nu="auto",
+        off_policy_batch_size=32,
+        off_policy_window=100,
+        nu_horizon=5.0,
+        target_policy_noise=0.2,
+        target_noise_clip=0.3,
+        policy_kwargs=dict(n_critics=2),
+    )
+    model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL, **kwargs).learn(256)
+    model.save(tmp_path / "qprop")
+    loaded = QProp.load(tmp_path / "qprop")
+    for name in ("nu", "off_policy_batch_size", "off_policy_window", "nu_horizon", "target_policy_noise", "_last_nu"):
+        assert getattr(loaded, name) == getattr(model, name), name
+    assert np.array_equal(loaded._nu_moments.average, model._nu_moments.average) and model._nu_moments.weight > 0
+    assert len(loaded.policy.qf_twins) == 1
+    for name, value in _params(loaded).items():
+        assert th.equal(value, _params(model)[name]), name
+    assert any(name.startswith("qf_twin_targets.") for name in _params(model))
+
+
+@pytest.mark.parametrize("nu", [0.5, "auto"])
+def test_same_seed_same_results_with_nu(nu):
+    def run() -> dict[str, th.Tensor]:
+        kwargs = dict(nu=nu, off_policy_batch_size=64, target_policy_noise=0.2, policy_kwargs=dict(n_critics=2))
+        return _params(QProp("MlpPolicy", "Pendulum-v1", seed=3, **SMALL, **kwargs).learn(256))
+
+    first, second = run(), run()
+    assert all(th.equal(first[name], second[name]) for name in first)

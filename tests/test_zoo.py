@@ -18,7 +18,7 @@ from stable_baselines3 import PPO
 
 from sb3_qprop import QProp
 from sb3_qprop.zoo import add_default_conf_file, default_conf_file, hyperparams_dir, register
-from sb3_qprop.zoo.hyperparams_opt import N_STEPS_CHOICES_ENV, sample_qprop_params
+from sb3_qprop.zoo.hyperparams_opt import N_STEPS_CHOICES_ENV, convert_qprop_params, sample_qprop_params
 
 ROOT = Path(__file__).resolve().parents[1]
 ENVS = [
@@ -145,16 +145,28 @@ def test_default_conf_file():
 def test_sampler_covers_the_paper_sweep(monkeypatch):
     monkeypatch.delenv(N_STEPS_CHOICES_ENV, raising=False)
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
-    study.optimize(lambda trial: float(len(sample_qprop_params(trial, 1, 1, {}))), n_trials=1)
-    choices = {name: tuple(dist.choices) for name, dist in study.trials[0].distributions.items()}  # type: ignore[attr-defined]
+    study.optimize(lambda trial: float(len(sample_qprop_params(trial, 1, 1, {}))), n_trials=20)
+    choices = {
+        name: tuple(dist.choices)  # type: ignore[attr-defined]
+        for trial in study.trials
+        for name, dist in trial.distributions.items()
+    }
     assert choices == {
         "n_steps": (1000, 5000, 25000),
         "target_kl": (0.1, 0.01, 0.001),
-        "qf_learning_rate": (1e-3, 1e-4),
+        "qf_learning_rate": (1e-3, 1e-4),  # for the paper's critic; TD3's has its own
         "qf_updates_ratio": (0.1, 0.5, 1.0),
         "eta_mode": ("conservative", "aggressive", "standard"),
+        "critic": ("paper", "td3"),
+        "nu": ("0.0", "0.2", "0.5", "1.0", "auto"),
     }
-    QProp("MlpPolicy", ENV, **sample_qprop_params(optuna.trial.FixedTrial(study.trials[0].params), 1, 1, {}))
+    for trial in study.trials:
+        QProp("MlpPolicy", ENV, **sample_qprop_params(optuna.trial.FixedTrial(trial.params), 1, 1, {}))
+    td3 = sample_qprop_params(optuna.trial.FixedTrial({**study.trials[0].params, "critic": "td3", "nu": "0.5"}), 1, 1, {})
+    assert td3["nu"] == 0.5 and td3["policy_kwargs"]["n_critics"] == 2 and td3["qf_learning_rate"] == 3e-4
+    assert convert_qprop_params({"critic": "td3", "nu": "auto"})["nu"] == "auto"
+    with pytest.raises(ValueError, match="critic preset"):
+        convert_qprop_params({"critic": "sac"})
     monkeypatch.setenv(N_STEPS_CHOICES_ENV, "128,256")
     params = sample_qprop_params(optuna.trial.FixedTrial({**study.trials[0].params, "n_steps": 128}), 1, 1, {})
     assert params["n_steps"] == 128

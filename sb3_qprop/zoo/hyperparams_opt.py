@@ -1,4 +1,5 @@
-"""Optuna sampler of QProp hyperparameters for rl-zoo3's ``--optimize``: the sweep of the paper (Gu et al., 2017)."""
+"""Optuna sampler of QProp hyperparameters for rl-zoo3's ``--optimize``: the sweep of the paper (Gu et al., 2017),
+the critic and the weight of the off-policy term."""
 
 import os
 from typing import Any
@@ -26,12 +27,29 @@ def n_steps_choices() -> tuple[int, ...]:
     return choices
 
 
+#: Critic settings the sampler chooses from: the paper's (QProp's defaults) and TD3's (Fujimoto et al., 2018: 256-256
+#: with the action at the input, minibatch 256, Adam 3e-4, tau 0.005, clipped double-Q, target policy smoothing 0.2).
+CRITIC_PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "td3": {
+        "policy_kwargs": {"qf_net_arch": [256, 256], "qf_action_layer": 0, "n_critics": 2},
+        "qf_batch_size": 256,
+        "qf_learning_rate": 3e-4,
+        "tau": 0.005,
+        "target_policy_noise": 0.2,
+    },
+}
+#: The weight of the off-policy term (Eq. 17), as strings (optuna's categorical choices should share one type).
+NU_CHOICES = ("0.0", "0.2", "0.5", "1.0", "auto")
+
+
 def sample_qprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
     Sampler for QProp hyperparameters, with the grid of the paper's sweep (Appendix D):
     batch size ``n_steps`` in {1000, 5000, 25000} (see :func:`n_steps_choices`), KL step ``target_kl``
-    in {0.1, 0.01, 0.001}, critic learning rate ``qf_learning_rate`` in {1e-3, 1e-4}, critic steps per
-    environment step ``qf_updates_ratio`` in {0.1, 0.5, 1.0} and the control variate ``eta_mode``.
+    in {0.1, 0.01, 0.001}, critic steps per environment step ``qf_updates_ratio`` in {0.1, 0.5, 1.0} and the
+    control variate ``eta_mode``; beyond the paper, the critic (:data:`CRITIC_PRESETS`; the paper's critic also
+    samples ``qf_learning_rate`` in {1e-3, 1e-4}) and the weight ``nu`` of the off-policy term (:data:`NU_CHOICES`).
 
     The other hyperparameters come from the YAML entry (and ``--hyperparams``). ``n_steps`` is per
     environment: with ``n_envs > 1`` the batch is ``n_steps * n_envs``.
@@ -42,20 +60,33 @@ def sample_qprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, additi
     :param additional_args: rl-zoo3's extra arguments (unused)
     :return: keyword arguments of ``QProp``
     """
-    return {
+    params = {
         "n_steps": trial.suggest_categorical("n_steps", n_steps_choices()),
         "target_kl": trial.suggest_categorical("target_kl", [0.1, 0.01, 0.001]),
-        "qf_learning_rate": trial.suggest_categorical("qf_learning_rate", [1e-3, 1e-4]),
         "qf_updates_ratio": trial.suggest_categorical("qf_updates_ratio", [0.1, 0.5, 1.0]),
         "eta_mode": trial.suggest_categorical("eta_mode", ["conservative", "aggressive", "standard"]),
+        "critic": trial.suggest_categorical("critic", list(CRITIC_PRESETS)),
+        "nu": trial.suggest_categorical("nu", NU_CHOICES),
     }
+    if params["critic"] == "paper":
+        params["qf_learning_rate"] = trial.suggest_categorical("qf_learning_rate", [1e-3, 1e-4])
+    return convert_qprop_params(params)
 
 
 def convert_qprop_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     """
-    Trial parameters to ``QProp`` keyword arguments (for ``--trial-id``); they already are.
+    Trial parameters to ``QProp`` keyword arguments (also for rl-zoo3's ``--trial-id``): the critic preset's
+    settings in place of its name, and ``nu`` as a float or ``"auto"``.
 
     :param sampled_params: ``trial.params`` of a trial of :func:`sample_qprop_params`
     :return: keyword arguments of ``QProp``
     """
-    return dict(sampled_params)
+    params = dict(sampled_params)
+    critic = params.pop("critic", "paper")
+    if critic not in CRITIC_PRESETS:
+        raise ValueError(f"Unknown critic preset {critic!r}, expected one of {tuple(CRITIC_PRESETS)}")
+    for key, value in CRITIC_PRESETS[critic].items():
+        params.setdefault(key, value)
+    if isinstance(params.get("nu"), str) and params["nu"] != "auto":
+        params["nu"] = float(params["nu"])
+    return params

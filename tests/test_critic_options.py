@@ -1,0 +1,71 @@
+"""TD3's remedies for the critic (Fujimoto et al., 2018): clipped double-Q and target policy smoothing."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from torch.nn import functional as F
+
+from sb3_qprop import QProp
+from sb3_qprop.common.critic import QNetwork, ensemble_critic_update
+
+
+def test_twin_target_is_the_minimum():
+    th.manual_seed(0)
+    obs_space, action_space = gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (2,))
+    qfs = [QNetwork(obs_space, action_space, [16, 16]) for _ in range(2)]
+    targets = [QNetwork(obs_space, action_space, [16, 16]) for _ in range(2)]
+    optimizer = th.optim.Adam([p for qf in qfs for p in qf.parameters()], lr=1e-3)
+    obs, actions, next_obs, next_actions = th.randn(32, 3), th.randn(32, 2), th.randn(32, 3), th.randn(32, 2)
+    rewards, discounts = th.randn(32, 1), th.full((32, 1), 0.9)
+    with th.no_grad():
+        expected_target = rewards.flatten() + 0.9 * th.minimum(
+            targets[0](next_obs, next_actions), targets[1](next_obs, next_actions)
+        )
+        # the two target networks disagree, so the minimum differs from either one
+        assert not th.equal(targets[0](next_obs, next_actions), targets[1](next_obs, next_actions))
+        expected_losses = [F.mse_loss(qf(obs, actions), expected_target) for qf in qfs]
+    before = [p.clone() for qf in qfs for p in qf.parameters()]
+    loss = ensemble_critic_update(qfs, targets, optimizer, obs, actions, rewards, next_obs, next_actions, discounts)
+    assert th.allclose(loss, expected_losses[0])
+    # both critics were stepped, each on its own MSE to the shared target
+    after = [p for qf in qfs for p in qf.parameters()]
+    assert all(not th.equal(b, a) for b, a in zip(before, after, strict=True))
+
+
+def test_twin_critics_train_and_policy_uses_the_first():
+    model = QProp(
+        "MlpPolicy", "Pendulum-v1", n_steps=64, learning_starts=64, seed=0, policy_kwargs=dict(n_critics=3), fused_critic=True
+    )
+    assert len(model.policy.q_networks()) == 3 and len(model.policy.q_target_networks()) == 3
+    assert sum(p.numel() for p in model.qf_optimizer.param_groups[0]["params"]) == 3 * sum(
+        p.numel() for p in model.policy.qf.parameters()
+    )
+    before = [[p.clone() for p in qf.parameters()] for qf in model.policy.q_target_networks()]
+    model.learn(128)
+    for old, target in zip(before, model.policy.q_target_networks(), strict=True):
+        assert all(not th.equal(o, p) for o, p in zip(old, target.parameters(), strict=True))
+
+
+def test_target_policy_noise_is_clipped_and_scaled():
+    env = gym.make("Pendulum-v1")  # actions in [-2, 2]: half-range 2
+    model = QProp("MlpPolicy", env, n_steps=64, target_policy_noise=0.2, target_noise_clip=0.3, seed=0)
+    th.manual_seed(0)
+    noise = model._target_policy_noise(th.zeros(100_000, 1))
+    assert noise.abs().max().item() == pytest.approx(0.3 * 2)
+    assert abs(noise.mean().item()) < 0.01
+    # away from the clip, a Gaussian of std 0.2 * 2: compare the fraction within one std
+    assert np.isclose((noise.abs() < 0.4).float().mean().item(), 0.6827, atol=0.01)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(target_policy_noise=-0.1), "target_policy_noise"),
+        (dict(target_noise_clip=-1.0), "target_noise_clip"),
+        (dict(policy_kwargs=dict(n_critics=0)), "n_critics"),
+    ],
+)
+def test_bad_critic_options(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        QProp("MlpPolicy", "Pendulum-v1", **kwargs)
