@@ -79,3 +79,29 @@ class NaNEnv(gym.Env):
             else:
                 reward = float("inf")
         return obs, reward, False, self.t >= 50, {}
+
+
+class UInt8ImageEnv(gym.Env):
+    """
+    A (1, 8, 8) uint8 image observation (SB3 divides it by 255 before a network sees it), reward the mean pixel
+    value / 255 minus the squared action; episodes of 20 steps.
+    """
+
+    def __init__(self):
+        self.observation_space = spaces.Box(0, 255, (1, 8, 8), dtype=np.uint8)
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), dtype=np.float32)
+        self.t = 0
+
+    def _obs(self):
+        return self.np_random.integers(0, 256, size=self.observation_space.shape, dtype=np.uint8)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        obs = self._obs()
+        reward = float(obs.mean() / 255.0 - np.square(action).sum())
+        return obs, reward, False, self.t >= 20, {}

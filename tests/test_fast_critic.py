@@ -10,6 +10,7 @@ from torch import nn
 from sb3_qprop import QProp
 from sb3_qprop.common.fast_critic import FusedCriticTrainer, supports_fused_update
 from sb3_qprop.qprop.qprop import critic_update
+from tests.envs import UInt8ImageEnv
 
 
 def _minibatches(n: int, obs_dim: int, action_dim: int, batch: int = 64):
@@ -41,7 +42,15 @@ def test_fused_update_matches_autograd(qf_action_layer):
     reference_losses = []
     for obs, actions, rewards, next_obs, next_mean, dones in batches:
         loss = critic_update(
-            reference_qf, reference_target, reference_optimizer, obs, actions, rewards, next_obs, next_mean, dones, gamma
+            reference_qf,
+            reference_target,
+            reference_optimizer,
+            obs,
+            actions,
+            rewards,
+            next_obs,
+            next_mean,
+            gamma * (1 - dones),
         )
         th._foreach_lerp_(list(reference_target.parameters()), list(reference_qf.parameters()), tau)
         reference_losses.append(loss)
@@ -49,7 +58,7 @@ def test_fused_update_matches_autograd(qf_action_layer):
     # in two rounds, so that the Adam state also goes through write_back and is read again
     fused_losses = []
     for round_batches in (batches[:25], batches[25:]):
-        trainer = FusedCriticTrainer(qf, qf_target, model.qf_optimizer, gamma, tau)
+        trainer = FusedCriticTrainer(qf, qf_target, model.qf_optimizer, tau)
         for obs, actions, rewards, next_obs, next_mean, dones in round_batches:
             errors = trainer(obs, actions, rewards, next_obs, next_mean, gamma * (1 - dones))
             fused_losses.append(errors.square().mean())
@@ -67,23 +76,30 @@ def test_fused_update_matches_autograd(qf_action_layer):
         assert th.allclose(state["exp_avg_sq"], reference_state["exp_avg_sq"], rtol=1e-4, atol=1e-10)
 
 
-def test_train_critic_same_with_and_without_fused_path():
-    """A round of QProp's critic training gives the same critic with fused_critic on and off (same replay samples)."""
-    model = QProp("MlpPolicy", "Pendulum-v1", n_steps=256, learning_starts=256, qf_updates_ratio=0.5, seed=0)
+@pytest.mark.parametrize("env", ["Pendulum-v1", UInt8ImageEnv], ids=["float", "uint8_image"])
+def test_train_critic_same_with_and_without_fused_path(env):
+    """
+    A round of QProp's critic training gives the same critic with fused_critic on and off (same replay samples),
+    also where QNetwork.forward preprocesses the observations (uint8 images are divided by 255).
+    """
+    env = env if isinstance(env, str) else env()
+    model = QProp("MlpPolicy", env, n_steps=256, learning_starts=256, qf_updates_ratio=0.5, seed=0)
     model.learn(768)  # critic and optimizer state from fused rounds
     policy_state = copy.deepcopy(model.policy.state_dict())
     optimizer_state = copy.deepcopy(model.qf_optimizer.state_dict())
-    results = []
+    results, q_means = [], []
     for fused in (True, False):
         model.policy.load_state_dict(policy_state)
         model.qf_optimizer.load_state_dict(optimizer_state)
         model.fused_critic = fused
         np.random.seed(1)  # the replay buffer samples with numpy's global RNG
-        loss, _ = model._train_critic(300)
+        loss, q_mean = model._train_critic(300)
         results.append(
             (loss, {name: p.detach().clone() for name, p in model.policy.named_parameters() if name.startswith("qf")})
         )
+        q_means.append(q_mean)
     assert results[0][0] == pytest.approx(results[1][0], rel=1e-4)
+    assert q_means[0] == pytest.approx(q_means[1], rel=1e-3, abs=1e-4)  # Q of the trained critic, by QNetwork.forward
     for name in results[0][1]:
         assert th.allclose(results[0][1][name], results[1][1][name], rtol=1e-3, atol=1e-5), name
 

@@ -21,6 +21,7 @@ class QNetwork(nn.Module):
     :param net_arch: Hidden layer sizes
     :param activation_fn: Activation function after every hidden layer
     :param action_layer: Index of the hidden layer whose input receives the action
+    :param normalize_images: Whether image observations are divided by 255, as the policy's ``normalize_images``
     """
 
     def __init__(
@@ -30,13 +31,15 @@ class QNetwork(nn.Module):
         net_arch: list[int],
         activation_fn: type[nn.Module] = nn.ReLU,
         action_layer: int = 1,
+        normalize_images: bool = True,
     ):
         super().__init__()
         if not 0 <= action_layer <= len(net_arch):
             raise ValueError(f"qf_action_layer must be in [0, {len(net_arch)}] for qf_net_arch={net_arch}, got {action_layer}")
         self.observation_space = observation_space
-        obs_dim = int(th.tensor(observation_space.shape).prod().item())
-        action_dim = get_action_dim(action_space)
+        self.normalize_images = normalize_images
+        self.obs_dim = obs_dim = int(th.tensor(observation_space.shape).prod().item())
+        self.action_dim = action_dim = get_action_dim(action_space)
 
         obs_layers: list[nn.Module] = []
         last_dim = obs_dim
@@ -52,10 +55,16 @@ class QNetwork(nn.Module):
         self.obs_net = nn.Sequential(*obs_layers)
         self.joint_net = nn.Sequential(*joint_layers)
 
+    def preprocess(self, obs: th.Tensor) -> th.Tensor:
+        """
+        :return: the network's input features of a batch of observations: SB3's ``preprocess_obs`` (uint8 images
+            divided by 255), flattened, float
+        """
+        return preprocess_obs(obs, self.observation_space, self.normalize_images).flatten(start_dim=1).float()
+
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """:return: Q_w(s, a), shape (batch,)"""
-        features = preprocess_obs(obs, self.observation_space).flatten(start_dim=1)
-        hidden = self.obs_net(features)
+        hidden = self.obs_net(self.preprocess(obs))
         return self.joint_net(th.cat([hidden, actions], dim=1)).squeeze(-1)
 
 
@@ -68,19 +77,29 @@ def critic_update(
     rewards: th.Tensor,
     next_observations: th.Tensor,
     next_mean_actions: th.Tensor,
-    dones: th.Tensor,
-    gamma: float,
+    not_done_discounts: th.Tensor,
 ) -> th.Tensor:
     """
-    One autograd gradient step of Eq. 13 on a minibatch: y = r + gamma (1 - done) Q_target(s', mu(s')),
-    loss = MSE(Q_w(s, a), y), then ``optimizer.step()``. Rewards and dones have shape (batch, 1).
+    One autograd gradient step of Eq. 13 on a minibatch: y = r + discount (1 - done) Q_target(s', mu(s')),
+    loss = MSE(Q_w(s, a), y), then ``optimizer.step()``.
 
+    :param rewards: shape (batch, 1)
+    :param not_done_discounts: discount * (1 - done), shape (batch, 1); the discount is gamma, or gamma^n for the
+        n-step returns of SB3's ``NStepReplayBuffer`` (its samples' ``discounts``)
     :return: the loss, detached
     """
     with th.no_grad():
-        target_q = rewards.flatten() + gamma * (1.0 - dones.flatten()) * qf_target(next_observations, next_mean_actions)
+        next_q = qf_target(next_observations, next_mean_actions)
+        target_q = rewards.flatten() + not_done_discounts.flatten() * next_q
     loss = F.mse_loss(qf(observations, actions), target_q)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
     return loss.detach()
+
+
+def polyak_lerp_(target_params: list[th.Tensor], params: list[th.Tensor], tau: float) -> None:
+    """The Polyak update of the critic's target, in place: target <- target + tau (online - target)."""
+    with th.no_grad():
+        for target, param in zip(target_params, params, strict=True):
+            target.lerp_(param, tau)

@@ -14,12 +14,32 @@ Polyak step (same forward pass, same gradients, Adam's formula, same target upda
 The flat copies are made when a trainer is created and written back to the modules and to the optimizer's state by
 :meth:`FusedCriticTrainer.write_back`, so save/load, the analytic term and the autograd path see ordinary tensors.
 ``tests/test_fast_critic.py`` checks the result against the autograd update with ``torch.optim.Adam``.
+
+Two of the operations are private to torch (``torch._fused_adam_`` and ``aten.threshold_backward``), so a torch
+release may rename or change them. :func:`fused_update_problem` checks them against the autograd update on a tiny
+batch; QProp runs it once per model and trains the critic with autograd, with a warning, where it finds a problem.
 """
+
+import copy
+from collections.abc import Callable
 
 import torch as th
 from torch import nn
 
-from sb3_qprop.common.critic import QNetwork
+from sb3_qprop.common.critic import QNetwork, critic_update, polyak_lerp_
+
+
+def _private_op(get: Callable[[], Callable]) -> Callable | None:
+    """:return: the op, or ``None`` where this torch lacks it"""
+    try:
+        return get()
+    except (AttributeError, RuntimeError):
+        return None
+
+
+# The private torch operations of the trainer, looked up once (None where missing).
+_fused_adam = _private_op(lambda: th._fused_adam_)
+_threshold_backward = _private_op(lambda: th.ops.aten.threshold_backward)
 
 
 def _weights_and_biases(qf: QNetwork) -> list[th.Tensor]:
@@ -84,19 +104,19 @@ class FusedCriticTrainer:
     Critic steps of Eq. 13: y = r + gamma (1 - done) Q_target(s', mu(s')), loss = MSE(Q_w(s, a), y), an Adam step,
     then target <- target + tau (online - target), without autograd and with flat buffers.
 
-    Create one per round of critic training, call it once per minibatch, then :meth:`write_back`.
+    Create one per round of critic training, call it once per minibatch, then :meth:`write_back`. Until then the
+    modules and the optimizer are untouched: dropping the trainer drops the round.
 
     :param qf: the critic (see :func:`supports_fused_update`)
     :param qf_target: its target network (same architecture)
     :param optimizer: the critic's ``torch.optim.Adam``; its hyperparameters and state are used and updated
-    :param gamma: discount factor
     :param tau: Polyak coefficient
     """
 
-    def __init__(self, qf: QNetwork, qf_target: QNetwork, optimizer: th.optim.Optimizer, gamma: float, tau: float):
+    def __init__(self, qf: QNetwork, qf_target: QNetwork, optimizer: th.optim.Optimizer, tau: float):
         assert supports_fused_update(qf, optimizer), "FusedCriticTrainer needs a ReLU QNetwork and a plain Adam"
         self.qf, self.qf_target, self.optimizer = qf, qf_target, optimizer
-        self.gamma, self.tau = gamma, tau
+        self.tau = tau
         self.action_layer = len(qf.obs_net) // 2
         self.params = _weights_and_biases(qf)
         self.target_params = _weights_and_biases(qf_target)
@@ -147,8 +167,10 @@ class FusedCriticTrainer:
         """
         One critic step on a minibatch.
 
+        :param observations: the critic's input features, ``qf.preprocess(observations)`` (as ``QNetwork.forward``
+            makes them); ``next_observations`` likewise
         :param rewards: shape (batch, 1)
-        :param not_done_discounts: gamma * (1 - done), shape (batch, 1)
+        :param not_done_discounts: discount * (1 - done), shape (batch, 1) (see :func:`critic_update`)
         :return: the TD errors Q_w(s, a) - y before the step, shape (batch, 1)
         """
         target_q, _, _ = self._forward(self.target.layers, next_observations, next_mean_actions, keep=False)
@@ -166,7 +188,7 @@ class FusedCriticTrainer:
             grad_input = grad_z @ self.online.views[2 * index]
             if index == self.action_layer:
                 grad_input = grad_input[:, : grad_input.shape[1] - actions.shape[1]]
-            grad_z = th.ops.aten.threshold_backward(grad_input, outputs[index - 1], 0)
+            grad_z = _threshold_backward(grad_input, outputs[index - 1], 0)
 
         self._adam_step()
         # Polyak update: target <- target + tau (online - target)
@@ -179,7 +201,7 @@ class FusedCriticTrainer:
         beta1, beta2 = group["betas"]
         self.state_step.add_(1)
         # the kernel behind torch.optim.Adam(fused=True), here on one flat vector
-        th._fused_adam_(
+        _fused_adam(
             [self.online.flat],
             [self.grad_flat],
             [self.exp_avg],
@@ -208,3 +230,69 @@ class FusedCriticTrainer:
                 "exp_avg": exp_avg.clone(),
                 "exp_avg_sq": exp_avg_sq.clone(),
             }
+
+    def is_finite(self) -> bool:
+        """:return: whether the parameters and target parameters of the round so far are all finite"""
+        return bool(th.isfinite(self.online.flat).all() and th.isfinite(self.target.flat).all())
+
+
+def _flat_parameters(module: nn.Module) -> th.Tensor:
+    return th.cat([param.detach().reshape(-1) for param in module.parameters()])
+
+
+def fused_update_problem(
+    qf: QNetwork, qf_target: QNetwork, optimizer: th.optim.Optimizer, tau: float, n_steps: int = 2, batch_size: int = 16
+) -> str | None:
+    """
+    Check the fused trainer against :func:`critic_update` and :func:`polyak_lerp_`, which use public torch only:
+    ``n_steps`` steps on a small random batch, each on copies of the critic and its target with a fresh Adam of
+    ``optimizer``'s hyperparameters. Nothing outside the copies changes and no global random state is used.
+
+    :return: ``None`` where the two agree (losses to 1e-3, the changes of the parameters and of the target
+        parameters to 1e-2 of their norm), else what went wrong, for a warning
+    """
+    ops = {"torch._fused_adam_": _fused_adam, "torch.ops.aten.threshold_backward": _threshold_backward}
+    missing = [name for name, op in ops.items() if op is None]
+    if missing:
+        return f"{' and '.join(missing)} missing"
+    group = optimizer.param_groups[0]
+    start, start_target = _flat_parameters(qf), _flat_parameters(qf_target)
+    generator = th.Generator(device=start.device).manual_seed(0)
+
+    def batch(*shape: int) -> th.Tensor:
+        return th.randn(n_steps, batch_size, *shape, generator=generator, device=start.device)
+
+    observation_shape = qf.observation_space.shape
+    columns = (batch(*observation_shape), batch(qf.action_dim), batch(1), batch(*observation_shape), batch(qf.action_dim))
+    not_done_discounts = 0.99 * (th.rand(n_steps, batch_size, 1, generator=generator, device=start.device) > 0.1)
+
+    def run(fused: bool) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """:return: the losses, and the changes of the parameters and of the target parameters, of one path"""
+        online, target = copy.deepcopy(qf), copy.deepcopy(qf_target)
+        adam = th.optim.Adam(online.parameters(), lr=group["lr"], betas=group["betas"], eps=group["eps"])
+        trainer = FusedCriticTrainer(online, target, adam, tau) if fused else None
+        losses = []
+        for obs, actions, rewards, next_obs, next_actions, discounts in zip(*columns, not_done_discounts, strict=True):
+            if trainer is not None:
+                errors = trainer(
+                    online.preprocess(obs), actions, rewards, online.preprocess(next_obs), next_actions, discounts
+                )
+                losses.append(errors.square().mean())
+            else:
+                losses.append(critic_update(online, target, adam, obs, actions, rewards, next_obs, next_actions, discounts))
+                polyak_lerp_(list(target.parameters()), list(online.parameters()), tau)
+        if trainer is not None:
+            trainer.write_back()
+        return th.stack(losses), _flat_parameters(online) - start, _flat_parameters(target) - start_target
+
+    try:
+        results = {fused: run(fused) for fused in (True, False)}
+    except Exception as error:  # a private op that raises: its signature or its rules changed
+        return f"{type(error).__name__}: {error}"
+    (fused_losses, fused_step, fused_target_step), (losses, step, target_step) = results[True], results[False]
+    if not th.allclose(fused_losses, losses, rtol=1e-3, atol=1e-6):
+        return f"its losses {fused_losses.tolist()} differ from the autograd update's {losses.tolist()}"
+    for what, fused_change, change in (("parameters", fused_step, step), ("target", fused_target_step, target_step)):
+        if not float((fused_change - change).norm()) <= 1e-2 * float(change.norm()):
+            return f"its step of the {what} differs from the autograd update's by {float((fused_change - change).norm()):.3g}"
+    return None

@@ -60,7 +60,12 @@ class QPropPolicy(ActorCriticPolicy):
         super()._build(lr_schedule)
         assert isinstance(self.observation_space, spaces.Box) and isinstance(self.action_space, spaces.Box)
         self.qf = QNetwork(
-            self.observation_space, self.action_space, self.qf_net_arch, self.qf_activation_fn, self.qf_action_layer
+            self.observation_space,
+            self.action_space,
+            self.qf_net_arch,
+            self.qf_activation_fn,
+            self.qf_action_layer,
+            normalize_images=self.normalize_images,
         )
         self.qf_target = copy.deepcopy(self.qf)
         self.qf_target.requires_grad_(False)

@@ -1,4 +1,6 @@
 import copy
+import inspect
+import warnings
 from collections import deque
 from collections.abc import Callable
 from functools import partial
@@ -28,8 +30,13 @@ from sb3_qprop.common.control_variate import (
     learning_signal,
     taylor_advantage,
 )
-from sb3_qprop.common.critic import critic_update
-from sb3_qprop.common.fast_critic import FusedCriticTrainer, copy_flat_into, supports_fused_update
+from sb3_qprop.common.critic import critic_update, polyak_lerp_
+from sb3_qprop.common.fast_critic import (
+    FusedCriticTrainer,
+    copy_flat_into,
+    fused_update_problem,
+    supports_fused_update,
+)
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
 SelfQProp = TypeVar("SelfQProp", bound="QProp")
@@ -97,8 +104,11 @@ class QProp(OnPolicyAlgorithm):
         written there as 0.999 for the kept fraction)
     :param fused_critic: Train the critic through ``FusedCriticTrainer`` (hand-written backward pass, flat Adam), which
         computes the same updates as the autograd path several times faster; it applies to the default ReLU critic
-        with Adam, other critics use autograd
-    :param replay_buffer_class: Replay buffer class (``ReplayBuffer`` or a subclass)
+        with Adam, other critics use autograd. It relies on two private torch operations: where they are missing or
+        disagree with autograd (checked once per model), a warning says so and the critic trains with autograd.
+    :param replay_buffer_class: Replay buffer class (``ReplayBuffer`` or a subclass). With SB3's
+        ``NStepReplayBuffer`` the critic learns from n-step returns, bootstrapping with the samples' gamma^n; its
+        ``gamma`` defaults to the model's and may not differ from it.
     :param replay_buffer_kwargs: Keyword arguments for the replay buffer
     :param rollout_buffer_class: Rollout buffer class to use. If ``None``, it will be automatically selected.
     :param rollout_buffer_kwargs: Keyword arguments to pass to the rollout buffer on creation
@@ -213,6 +223,7 @@ class QProp(OnPolicyAlgorithm):
         )
         self.replay_buffer = None
         self._n_qf_updates = 0
+        self._fused_critic_works: bool | None = None  # checked at the first critic round (see _use_fused_critic)
 
         if self.env is not None and normalize_advantage and self.n_steps * self.env.num_envs < 2:
             raise ValueError(
@@ -256,6 +267,11 @@ class QProp(OnPolicyAlgorithm):
             raise ValueError(f"line_search_shrinking_factor must be in (0, 1), got {self.line_search_shrinking_factor}")
         if self.qf_batch_size > self.buffer_size:
             raise ValueError(f"qf_batch_size={self.qf_batch_size} is larger than buffer_size={self.buffer_size}")
+        if self.replay_buffer_kwargs.get("gamma", self.gamma) != self.gamma:
+            raise ValueError(
+                f"replay_buffer_kwargs has gamma={self.replay_buffer_kwargs['gamma']}, but gamma={self.gamma}: the "
+                "critic's n-step targets would use another discount than the advantages (leave it out to use gamma)"
+            )
         if self.learning_starts > self.buffer_size:
             raise ValueError(
                 f"learning_starts={self.learning_starts} exceeds buffer_size={self.buffer_size}: the critic would never train"
@@ -282,6 +298,9 @@ class QProp(OnPolicyAlgorithm):
     def _make_replay_buffer(self) -> None:
         replay_buffer_class = self.replay_buffer_class or ReplayBuffer
         replay_buffer_kwargs = {"handle_timeout_termination": True, **self.replay_buffer_kwargs}
+        if "gamma" in inspect.signature(replay_buffer_class).parameters:
+            # an n-step buffer (SB3's NStepReplayBuffer) discounts its returns with the model's gamma
+            replay_buffer_kwargs.setdefault("gamma", self.gamma)
         self.replay_buffer = replay_buffer_class(
             self.buffer_size,
             self.observation_space,  # type: ignore[arg-type]
@@ -405,21 +424,27 @@ class QProp(OnPolicyAlgorithm):
 
     def _train_critic(self, gradient_steps: int) -> tuple[float, float]:
         """
-        DDPG-style critic training (Eq. 13): y = r + gamma (1 - done) Q_target(s', mu_theta(s')), MSE, Adam,
-        Polyak update of the target after every step.
+        DDPG-style critic training (Eq. 13): y = r + discount (1 - done) Q_target(s', mu_theta(s')), MSE, Adam,
+        Polyak update of the target after every step. The discount is gamma, or the samples' ``discounts``
+        (gamma^n) where the replay buffer gives them, as SB3's ``NStepReplayBuffer`` does (as in TD3).
 
         The policy does not change during critic training, so all minibatches of a chunk are drawn in one
         ``ReplayBuffer.sample`` call (i.i.d. with replacement, as separate calls would be) and the target
         actions mu_theta(s') are computed for the whole chunk up front. With ``fused_critic`` (and a ReLU critic with
         plain Adam) the steps run through :class:`FusedCriticTrainer`, which computes the same updates faster.
 
+        If the loss or the parameters are not finite at the end of the round, it raises a ValueError and leaves
+        the critic, its target and its optimizer as they were before the round.
+
         :return: mean critic loss over the steps, and mean Q_w(s, a) over the last chunk after training
         """
         assert self.replay_buffer is not None
         qf, qf_target = self.policy.qf, self.policy.qf_target
-        trainer = None
-        if self.fused_critic and supports_fused_update(qf, self.qf_optimizer):
-            trainer = FusedCriticTrainer(qf, qf_target, self.qf_optimizer, self.gamma, self.tau)
+        trainer, state_before = None, None
+        if self._use_fused_critic():
+            trainer = FusedCriticTrainer(qf, qf_target, self.qf_optimizer, self.tau)  # works on copies until write_back
+        else:  # autograd changes the modules in place: keep what undoes a diverged round
+            state_before = copy.deepcopy((qf.state_dict(), qf_target.state_dict(), self.qf_optimizer.state_dict()))
         qf_params, qf_target_params = list(qf.parameters()), list(qf_target.parameters())
         losses, td_errors = [], []
         # Bound the memory of one chunk to about 64k transitions.
@@ -431,34 +456,65 @@ class QProp(OnPolicyAlgorithm):
             data = self.replay_buffer.sample(steps * self.qf_batch_size, env=self._vec_normalize_env)
             observations, next_observations = data.observations.float(), data.next_observations.float()
             actions, rewards, dones = data.actions.float(), data.rewards.float(), data.dones.float()
+            discounts = getattr(data, "discounts", None)  # gamma^n per sample from an n-step buffer (SB3 >= 2.6)
             with th.no_grad():
                 # in pieces of 1024 states, whose activations stay in cache (faster than one pass over the chunk)
                 next_mean_actions = th.cat([self.policy.mean_actions(piece) for piece in next_observations.split(1024)])
-                not_done_discounts = self.gamma * (1.0 - dones)
-            columns = (observations, actions, rewards, next_observations, next_mean_actions, not_done_discounts, dones)
+                not_done_discounts = (self.gamma if discounts is None else discounts.float()) * (1.0 - dones)
+            if trainer is not None:  # the fused trainer takes the critic's input features, as QNetwork.forward makes them
+                critic_observations, critic_next_observations = qf.preprocess(observations), qf.preprocess(next_observations)
+            else:
+                critic_observations, critic_next_observations = observations, next_observations
+            columns = (critic_observations, actions, rewards, critic_next_observations, next_mean_actions, not_done_discounts)
             # the minibatches as views, made by one unbind per column
-            for *minibatch, not_done_discount, done in zip(
-                *(column.view(steps, self.qf_batch_size, -1).unbind(0) for column in columns), strict=True
-            ):
+            for minibatch in zip(*(column.view(steps, self.qf_batch_size, -1).unbind(0) for column in columns), strict=True):
                 if trainer is not None:
-                    td_errors.append(trainer(*minibatch, not_done_discount))
+                    td_errors.append(trainer(*minibatch))
                 else:
-                    loss = critic_update(qf, qf_target, self.qf_optimizer, *minibatch, done, self.gamma)
-                    # Polyak update in place, one fused call: target <- target + tau (online - target)
-                    th._foreach_lerp_(qf_target_params, qf_params, self.tau)
-                    losses.append(loss)
+                    losses.append(critic_update(qf, qf_target, self.qf_optimizer, *minibatch))
+                    polyak_lerp_(qf_target_params, qf_params, self.tau)
+        # the MSE of every step, averaged (equal minibatch sizes)
+        mean_loss = (th.cat(td_errors).square().mean() if td_errors else th.stack(losses).mean()).item()
+        if trainer is not None:
+            parameters_finite = trainer.is_finite()
+        else:
+            parameters_finite = bool(th.isfinite(th.nn.utils.parameters_to_vector(qf_params + qf_target_params)).all())
+        if not (np.isfinite(mean_loss) and parameters_finite):
+            if state_before is not None:
+                qf.load_state_dict(state_before[0])
+                qf_target.load_state_dict(state_before[1])
+                self.qf_optimizer.load_state_dict(state_before[2])
+                self.qf_optimizer.zero_grad(set_to_none=True)
+            raise ValueError(
+                f"QProp: the critic loss is not finite (NaN or inf) at timestep {self.num_timesteps}: Q_w diverged. "
+                "The critic, its target and its optimizer were left as they were before this round of critic training. "
+                "Lower qf_learning_rate, or normalise the rewards (VecNormalize)."
+            )
         if trainer is not None:
             trainer.write_back()
         self._n_qf_updates += gradient_steps
-        # the MSE of every step, averaged (equal minibatch sizes)
-        mean_loss = (th.cat(td_errors).square().mean() if td_errors else th.stack(losses).mean()).item()
-        if not np.isfinite(mean_loss):
-            raise ValueError(
-                "The critic loss is not finite: Q_w diverged. Lower qf_learning_rate, or normalise the rewards (VecNormalize)."
-            )
         with th.no_grad():
             q_mean = qf(observations[:1024], actions[:1024]).mean().item()
         return mean_loss, q_mean
+
+    def _use_fused_critic(self) -> bool:
+        """
+        Whether the critic trains through :class:`FusedCriticTrainer`: ``fused_critic``, a critic and optimizer it
+        supports, and private torch operations that agree with autograd. The last is checked once per model
+        (:func:`fused_update_problem`); where it fails, one warning says so and the critic trains with autograd.
+        """
+        if not (self.fused_critic and supports_fused_update(self.policy.qf, self.qf_optimizer)):
+            return False
+        if self._fused_critic_works is None:
+            problem = fused_update_problem(self.policy.qf, self.policy.qf_target, self.qf_optimizer, self.tau)
+            self._fused_critic_works = problem is None
+            if problem is not None:
+                warnings.warn(
+                    f"QProp: the fused critic update does not work with torch {th.__version__} ({problem}); the critic "
+                    "is trained with autograd instead (the same updates, slower). Pass fused_critic=False to silence this.",
+                    stacklevel=3,
+                )
+        return self._fused_critic_works
 
     # ------------------------------------------------------------------ policy step (Eq. 9)
 
@@ -702,7 +758,8 @@ class QProp(OnPolicyAlgorithm):
         return {name: gradient.detach() for (name, _), gradient in zip(named_params, gradients, strict=True)}
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "qf_optimizer", "actor_optimizer"]
+        # whether the fused critic works is a property of the torch that runs the model, not of the model
+        return [*super()._excluded_save_params(), "qf_optimizer", "actor_optimizer", "_fused_critic_works"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer", "qf_optimizer", "actor_optimizer"], []
