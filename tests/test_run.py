@@ -94,3 +94,18 @@ def test_tensorboard_and_progress_bar(tmp_path):
     model = QProp("MlpPolicy", "Pendulum-v1", tensorboard_log=str(tmp_path), seed=0, **SMALL)
     model.learn(128, progress_bar=True)
     assert list(tmp_path.glob("QProp_1/events.out.tfevents.*"))
+
+
+def test_estimate_policy_gradient_leaves_training_statistics_alone():
+    """The episodes of estimate_policy_gradient's batch do not reach rollout/ep_rew_mean (ep_info_buffer)."""
+    model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **{**SMALL, "n_steps": 256})
+    model.estimate_policy_gradient()  # before any training: the buffers are not made by it
+    assert model.ep_info_buffer is None and model.ep_success_buffer is None
+    model.learn(512)
+    episodes = list(model.ep_info_buffer)
+    assert len(episodes) == 2  # Pendulum's 200-step episodes
+    model.estimate_policy_gradient()  # 256 more steps: at least one more episode ends
+    assert list(model.ep_info_buffer) == episodes
+    assert len(model.ep_success_buffer) == 0
+    model.learn(256, reset_num_timesteps=False)
+    assert len(model.ep_info_buffer) > len(episodes)  # training episodes still count

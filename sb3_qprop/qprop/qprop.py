@@ -704,7 +704,8 @@ class QProp(OnPolicyAlgorithm):
         ``analytic_scaling``.
 
         Nothing is trained and no parameter changes; the batch is not added to the replay buffer, callbacks
-        are not called, ``num_timesteps`` is restored and VecNormalize statistics are frozen meanwhile.
+        are not called, ``num_timesteps`` is restored, the batch's episodes are left out of the training statistics
+        (``ep_info_buffer``, ``ep_success_buffer``) and VecNormalize statistics are frozen meanwhile.
         Only the environments advance.
 
         :param eta_mode: the estimator (``"standard"``, ``"conservative"``, ``"aggressive"`` or ``"none"``);
@@ -722,15 +723,16 @@ class QProp(OnPolicyAlgorithm):
             return self._batch_policy_gradient(eta_mode)
         if self.env is None:
             raise ValueError("estimate_policy_gradient needs an environment: pass env to the model or call set_env()")
-        if self.ep_info_buffer is None or self.ep_success_buffer is None:
-            self.ep_info_buffer = deque(maxlen=self._stats_window_size)
-            self.ep_success_buffer = deque(maxlen=self._stats_window_size)
         if self._last_obs is None:
             self._last_obs = self.env.reset()  # type: ignore[assignment]
             self._last_episode_starts = np.ones((self.env.num_envs,), dtype=bool)
             if self._vec_normalize_env is not None:
                 self._last_original_obs = self._vec_normalize_env.get_original_obs()
         num_timesteps = self.num_timesteps
+        # the batch's episodes go to throwaway buffers, so that rollout/ep_rew_mean counts training episodes only
+        episode_buffers = self.ep_info_buffer, self.ep_success_buffer
+        self.ep_info_buffer = deque(maxlen=self._stats_window_size)
+        self.ep_success_buffer = deque(maxlen=self._stats_window_size)
         normalize_training = None
         if self._vec_normalize_env is not None:
             normalize_training, self._vec_normalize_env.training = self._vec_normalize_env.training, False
@@ -740,6 +742,7 @@ class QProp(OnPolicyAlgorithm):
             self.collect_rollouts(self.env, callback, self.rollout_buffer, self.n_steps, store_transitions=False)
         finally:
             self.num_timesteps = num_timesteps
+            self.ep_info_buffer, self.ep_success_buffer = episode_buffers
             if self._vec_normalize_env is not None:
                 self._vec_normalize_env.training = normalize_training  # type: ignore[assignment]
         return self._batch_policy_gradient(eta_mode)
