@@ -7,7 +7,8 @@ import torch as th
 from torch.nn import functional as F
 
 from sb3_qprop import QProp
-from sb3_qprop.common.critic import QNetwork, ensemble_critic_update
+from sb3_qprop.common.critic import QNetwork, ensemble_critic_update, polyak_lerp_
+from sb3_qprop.common.fast_critic import FusedCriticTrainer, supports_fused_update
 
 
 def test_twin_target_is_the_minimum():
@@ -69,3 +70,38 @@ def test_target_policy_noise_is_clipped_and_scaled():
 def test_bad_critic_options(kwargs, message):
     with pytest.raises(ValueError, match=message):
         QProp("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+def test_fused_twin_critics_match_autograd():
+    """FusedCriticTrainer with two critics = ensemble_critic_update + Polyak, step for step."""
+    th.manual_seed(1)
+    obs_space, action_space = gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (2,))
+
+    def make():
+        qfs = [QNetwork(obs_space, action_space, [16, 16]) for _ in range(2)]
+        targets = [QNetwork(obs_space, action_space, [16, 16]) for _ in range(2)]
+        return qfs, targets
+
+    qfs, targets = make()
+    ref_qfs, ref_targets = make()
+    for source, copy in zip([*qfs, *targets], [*ref_qfs, *ref_targets], strict=True):
+        copy.load_state_dict(source.state_dict())
+    optimizer = th.optim.Adam([p for qf in qfs for p in qf.parameters()], lr=1e-2)
+    ref_optimizer = th.optim.Adam([p for qf in ref_qfs for p in qf.parameters()], lr=1e-2)
+    assert supports_fused_update(qfs, optimizer) and not supports_fused_update(qfs[:1], optimizer)
+    trainer = FusedCriticTrainer(qfs, targets, optimizer, tau=0.1)
+    ref_params = [p for qf in ref_qfs for p in qf.parameters()]
+    ref_target_params = [p for qf in ref_targets for p in qf.parameters()]
+    for _ in range(5):
+        obs, actions, next_obs, next_actions = th.randn(32, 3), th.randn(32, 2), th.randn(32, 3), th.randn(32, 2)
+        rewards, discounts = th.randn(32, 1), th.full((32, 1), 0.9)
+        errors = trainer(obs, actions, rewards, next_obs, next_actions, discounts)
+        loss = ensemble_critic_update(
+            ref_qfs, ref_targets, ref_optimizer, obs, actions, rewards, next_obs, next_actions, discounts
+        )
+        polyak_lerp_(ref_target_params, ref_params, 0.1)
+        assert th.allclose(errors.square().mean(), loss, rtol=1e-5)
+    trainer.write_back()
+    for network, reference in zip([*qfs, *targets], [*ref_qfs, *ref_targets], strict=True):
+        for param, ref_param in zip(network.parameters(), reference.parameters(), strict=True):
+            assert th.allclose(param, ref_param, atol=1e-5), (param - ref_param).abs().max()
