@@ -98,7 +98,11 @@ SETTINGS: dict[str, Any] = {
     "nu": 0.0,
 }
 #: the DPG columns of the report: key in the results, label
-DPG_KINDS = {"dpg_batch": "DPG on batch states", "dpg_replay": "DPG on replay states"}
+DPG_KINDS = {
+    "dpg_batch": "DPG on batch states",
+    "dpg_replay": "DPG on replay states",
+    "dpg_recent": "DPG on recent replay states",
+}
 
 
 def make_env(env_id: str, n_envs: int, seed: int) -> VecNormalize:
@@ -139,9 +143,7 @@ def frozen_copy(model: QProp, env_id: str, seed: int) -> QProp:
 
 def mean_network_mask(model: QProp) -> np.ndarray:
     """:return: a boolean mask over the flattened actor parameters (``variance.flatten`` order): True but for log_std"""
-    return np.concatenate(
-        [np.full(param.numel(), name != "log_std") for name, param in model.policy.actor_named_parameters()]
-    )
+    return np.concatenate([np.full(param.numel(), name != "log_std") for name, param in model.policy.actor_named_parameters()])
 
 
 def deterministic_gradients(model: QProp, observations: th.Tensor, n_groups: int = 1) -> np.ndarray:
@@ -276,6 +278,8 @@ def measure(model: QProp, env_id: str, seed: int, args: argparse.Namespace) -> d
     snapshot = parameter_snapshot(copy)
     batches = reference_batches(copy, args.reference_steps)
     replay_dpg, replay = replay_critic_statistics(copy, args.replay_states, args.replay_groups)
+    copy.off_policy_batch_size, copy.off_policy_window = args.replay_states, args.recent_window
+    recent_dpg = deterministic_gradients(copy, copy._replay_observations(), args.replay_groups)
     frozen_check = bool(np.array_equal(snapshot, parameter_snapshot(copy)))
 
     gae, mask = batches["gae"], mean_network_mask(copy)
@@ -286,6 +290,7 @@ def measure(model: QProp, env_id: str, seed: int, args: argparse.Namespace) -> d
         "gae_batch": cosine_statistics(gae, gae, mask, rng, args.n_bootstrap, paired=True),
         "dpg_batch": cosine_statistics(batches["dpg"], gae, mask, rng, args.n_bootstrap, paired=True),
         "dpg_replay": cosine_statistics(replay_dpg, gae, mask, rng, args.n_bootstrap, paired=False),
+        "dpg_recent": cosine_statistics(recent_dpg, gae, mask, rng, args.n_bootstrap, paired=False),
     }
     logged = model.logger.name_to_value  # the training model's: what its last iteration logged
     return {
@@ -370,7 +375,7 @@ def summary_line(row: dict[str, Any]) -> str:
     gradients = row["gradients"]
     return (
         f"{row['timesteps']} steps, train {row['train_s']:.0f} s, measure {row['measure_s']:.0f} s, "
-        f"cos DPG batch {gradients['dpg_batch']['cosine_mean_net']:.3f}, replay {gradients['dpg_replay']['cosine_mean_net']:.3f}, "
+        "cos DPG (mean-net) " + ", ".join(f"{key[4:]} {gradients[key]['cosine_mean_net']:.3f}" for key in DPG_KINDS) + ", "
         f"one GAE batch {gradients['gae_batch']['row_cosine_mean']:.3f}, corr {row['correlation']['pooled']:.3f}, "
         f"Q {row['critic']['replay']['q_mean']:.3g}, TD {row['critic']['replay']['td_loss']:.3g}, frozen {row['frozen_check']}"
     )
@@ -390,7 +395,9 @@ def option_kwargs(option: str, args: argparse.Namespace) -> dict[str, Any]:
 def train_and_measure(env_id: str, option: str, args: argparse.Namespace) -> dict[str, Any]:
     """Train one option on one env, measuring at the snapshots. :return: its results"""
     set_random_seed(args.seed)
-    model = QProp("MlpPolicy", make_env(env_id, args.n_envs, args.seed), seed=args.seed, device="cpu", **option_kwargs(option, args))
+    model = QProp(
+        "MlpPolicy", make_env(env_id, args.n_envs, args.seed), seed=args.seed, device="cpu", **option_kwargs(option, args)
+    )
     callback = SnapshotCallback(args.snapshots, env_id, args.seed + 1, args)
     model.learn(args.train_steps, callback=callback)
     train_s = time.perf_counter() - callback.start - callback.measure_s
@@ -410,47 +417,53 @@ def cosine_cell(row: dict[str, Any]) -> str:
 
 def snapshot_rows(result: dict, env_id: str) -> list[tuple[str, str, dict[str, Any]]]:
     """:return: (option, snapshot, row) of one env, in the order of the options and the snapshots"""
-    by_option = result["results"][env_id]
+    by_option = result["results"].get(env_id, {})
     return [
         (option, snapshot, row)
         for option in result["setup"]["options"]
+        if option in by_option
         for snapshot, row in by_option[option]["snapshots"].items()
     ]
 
 
 def env_tables(result: dict, env_id: str) -> list[str]:
     """:return: the two tables of one env"""
+    dpg_headers = " | ".join(f"cos {label}: all / mean-net [95% CI]" for label in DPG_KINDS.values())
     lines = [
         f"### {env_id}",
         "",
-        "| option | steps | train s | train return | cos DPG batch states: all / mean-net [95% CI] | "
-        "cos DPG replay states: all / mean-net [95% CI] | cos one GAE batch (LOO) | corr(A_hat, A_bar) | Q mean | TD loss |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| option | steps | train s | train return | {dpg_headers} | cos one GAE batch (LOO) | corr(A_hat, A_bar) | "
+        "Q mean | TD loss |",
+        "|---|---|---|---|" + "---|" * len(DPG_KINDS) + "---|---|---|---|",
     ]
     for option, _, row in snapshot_rows(result, env_id):
         gradients, critic = row["gradients"], row["critic"]["replay"]
+        cells = " | ".join(cosine_cell(gradients[key]) for key in DPG_KINDS)
         lines.append(
             f"| {option} | {row['timesteps']} | {row['train_s']:.0f} | {optional(row['train_return_mean'], '.0f')} | "
-            f"{cosine_cell(gradients['dpg_batch'])} | {cosine_cell(gradients['dpg_replay'])} | "
-            f"{gradients['gae_batch']['row_cosine_mean']:.3f} ± {gradients['gae_batch']['row_cosine_std']:.3f} | "
+            f"{cells} | {gradients['gae_batch']['row_cosine_mean']:.3f} ± {gradients['gae_batch']['row_cosine_std']:.3f} | "
             f"{row['correlation']['pooled']:.3f} | {critic['q_mean']:.3g} | {critic['td_loss']:.3g} |"
         )
     lines += [
         "",
-        "| option | steps | reference: steps, half-split cos | per-batch cos DPG batch (LOO) | per-group cos DPG replay | "
-        "noise-corrected cos: DPG batch / replay / one GAE batch | per-batch corr | Q(s, a) / lambda-return on batches | "
-        "last iteration qf_loss, q_mean | critic updates | frozen |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| option | steps | reference: steps, half-split cos | per-batch / per-group cos: "
+        + " / ".join(DPG_KINDS.values())
+        + " | noise-corrected cos: "
+        + " / ".join(DPG_KINDS.values())
+        + " / g* itself | per-batch corr | Q(s, a) / lambda-return on batches | last iteration qf_loss, q_mean | "
+        "critic updates | frozen |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for option, _, row in snapshot_rows(result, env_id):
         gradients, critic, reference = row["gradients"], row["critic"], row["reference"]
+        spread = " / ".join(
+            f"{gradients[key]['row_cosine_mean']:.3f} ± {gradients[key]['row_cosine_std']:.3f}" for key in DPG_KINDS
+        )
         corrected = " / ".join(
-            optional(gradients[key]["cosine_mean_net_noise_corrected"]) for key in ("dpg_batch", "dpg_replay", "gae_batch")
+            optional(gradients[key]["cosine_mean_net_noise_corrected"]) for key in [*DPG_KINDS, "gae_batch"]
         )
         lines.append(
-            f"| {option} | {row['timesteps']} | {reference['steps']}, {reference['half_split_cosine']:.3f} | "
-            f"{gradients['dpg_batch']['row_cosine_mean']:.3f} ± {gradients['dpg_batch']['row_cosine_std']:.3f} | "
-            f"{gradients['dpg_replay']['row_cosine_mean']:.3f} ± {gradients['dpg_replay']['row_cosine_std']:.3f} | "
+            f"| {option} | {row['timesteps']} | {reference['steps']}, {reference['half_split_cosine']:.3f} | {spread} | "
             f"{corrected} | {row['correlation']['per_batch_mean']:.3f} ± {row['correlation']['per_batch_std']:.3f} | "
             f"{critic['batch_q_mean']:.3g} / {critic['batch_lambda_return_mean']:.3g} | "
             f"{optional(critic['last_iteration_qf_loss'], '.3g')}, {optional(critic['last_iteration_q_mean'], '.3g')} | "
@@ -463,8 +476,9 @@ def reading(result: dict) -> list[str]:
     """:return: a short reading of the results, derived from the numbers (so that it says what they say)"""
     lines = []
     for env_id in result["setup"]["envs"]:
-        rows = snapshot_rows(result, env_id)
-        last = {option: row for option, _, row in rows}  # the last snapshot of each option
+        last = {option: row for option, _, row in snapshot_rows(result, env_id)}  # the last snapshot of each option
+        if not last:
+            continue
         for key, label in DPG_KINDS.items():
             ranked = sorted(last, key=lambda option: last[option]["gradients"][key]["cosine_mean_net"], reverse=True)
             text = ", ".join(
@@ -474,7 +488,9 @@ def reading(result: dict) -> list[str]:
                 for option in ranked
             )
             lines.append(f"- {env_id}, last snapshot, cosine of the {label} to g* (mean network): {text}.")
-        one_batch = ", ".join(f"{option} {row['gradients']['gae_batch']['row_cosine_mean']:.3f}" for option, row in last.items())
+        one_batch = ", ".join(
+            f"{option} {row['gradients']['gae_batch']['row_cosine_mean']:.3f}" for option, row in last.items()
+        )
         halves = ", ".join(f"{option} {row['reference']['half_split_cosine']:.3f}" for option, row in last.items())
         lines.append(
             f"- {env_id}: for scale, one training batch's own GAE estimate has a leave-one-out cosine of {one_batch} to "
@@ -486,7 +502,8 @@ def reading(result: dict) -> list[str]:
         times = {option: row["train_s"] for option, row in last.items()}
         base = times.get("paper")
         time_text = ", ".join(
-            f"{option} {seconds:.0f} s" + (f" ({seconds / base:.1f} x paper)" if base else "") for option, seconds in times.items()
+            f"{option} {seconds:.0f} s" + (f" ({seconds / base:.1f} x paper)" if base else "")
+            for option, seconds in times.items()
         )
         lines.append(
             f"- {env_id}: corr(A_hat, A_bar) on the reference batches between {min(correlations):.3f} and "
@@ -519,7 +536,8 @@ def to_markdown(result: dict) -> str:
         f"measurement seed {setup['measurement_seed']}",
         f"- DPG = E[grad_a Q_w(s, a)|a=mu(s) grad mu(s)] on the reference batches' states and on "
         f"{setup['replay_states']} replay states ({setup['replay_groups']} groups)",
-        f"- Wall time: {result['wall_s']:.0f} s",
+        f"- Wall time: {result['wall_s']:.0f} s"
+        + ("" if result["complete"] else " so far: **incomplete**, the runs not listed below were not (yet) measured"),
         f"- Machine: {info['cpu']}, {info['platform']}, Python {info['python']}, torch {info['torch']} "
         f"({info['torch_threads']} thread), SB3 {info['stable_baselines3']}, sb3-contrib {info['sb3_contrib']}, "
         f"gymnasium {info['gymnasium']}, mujoco {info['mujoco']}",
@@ -545,11 +563,12 @@ def to_markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-def write_report(result: dict, output: Path) -> None:
-    """Write critic.md of ``result`` into ``output`` (and print it)."""
+def write_report(result: dict, output: Path, echo: bool = True) -> None:
+    """Write critic.md of ``result`` into ``output`` (and print it with ``echo``)."""
     markdown = to_markdown(result)
     (output / "critic.md").write_text(markdown)
-    print(markdown)
+    if echo:
+        print(markdown)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -567,6 +586,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="training seed; the measurement uses seed + 1")
     parser.add_argument("--reference-steps", type=int, default=20_000, help="on-policy steps of the reference gradient")
     parser.add_argument("--replay-states", type=int, default=20_000, help="replay states of the DPG on replay states")
+    parser.add_argument(
+        "--recent-window",
+        type=int,
+        default=10_000,
+        help="the DPG on recent replay states draws from this many newest transitions",
+    )
     parser.add_argument("--replay-groups", type=int, default=10, help="groups of replay states (per-group spread, bootstrap)")
     parser.add_argument("--n-bootstrap", type=int, default=1000, help="bootstrap resamples for the cosine intervals")
     parser.add_argument("--output", type=Path, default=Path("docs/benchmarks"), help="folder for critic.md and critic.json")
@@ -591,15 +616,11 @@ def main(argv: list[str] | None = None) -> None:
         return
     th.set_num_threads(1)
     start = time.perf_counter()
-    results: dict[str, dict[str, Any]] = {}
-    for env_id in args.envs:
-        results[env_id] = {}
-        for option in args.options:
-            print(f"{env_id} {option}", flush=True)
-            results[env_id][option] = train_and_measure(env_id, option, args)
+    results: dict[str, dict[str, Any]] = {env_id: {} for env_id in args.envs}
     command = "python benchmarks/critic.py" + (" " + " ".join(sys.argv[1:] if argv is None else argv)).rstrip()
     result = {
         "command": command,
+        "complete": False,
         "setup": {
             "envs": args.envs,
             "options": {option: OPTIONS[option] for option in args.options},
@@ -614,17 +635,30 @@ def main(argv: list[str] | None = None) -> None:
             "measurement_seed": args.seed + 1,
             "reference_steps": args.reference_steps,
             "replay_states": args.replay_states,
+            "recent_window": args.recent_window,
             "replay_groups": args.replay_groups,
             "n_bootstrap": args.n_bootstrap,
         },
         "results": results,
-        "wall_s": time.perf_counter() - start,
+        "wall_s": 0.0,
         "machine": machine_info(),
     }
     args.output.mkdir(parents=True, exist_ok=True)
-    (args.output / "critic.json").write_text(json.dumps(result, indent=2))
-    write_report(result, args.output)
-    frozen = [row["frozen_check"] for by_option in results.values() for run in by_option.values() for row in run["snapshots"].values()]
+    for env_id in args.envs:
+        for option in args.options:
+            print(f"{env_id} {option}", flush=True)
+            results[env_id][option] = train_and_measure(env_id, option, args)
+            # after every run, so that an interrupted benchmark keeps what it measured (see --from-json)
+            result["complete"] = env_id == args.envs[-1] and option == args.options[-1]
+            result["wall_s"] = time.perf_counter() - start
+            (args.output / "critic.json").write_text(json.dumps(result, indent=2))
+            write_report(result, args.output, echo=result["complete"])
+    frozen = [
+        row["frozen_check"]
+        for by_option in results.values()
+        for run in by_option.values()
+        for row in run["snapshots"].values()
+    ]
     if not all(frozen):
         raise RuntimeError("A measurement changed a parameter or a VecNormalize statistic: the copy was not frozen")
 

@@ -122,6 +122,22 @@ def test_hyperparams_cover_envs(algo):
                 assert not unset & set(entry), env_id
 
 
+def test_td3_reference_entries_are_rl_zoo3s():
+    """hyperparams/td3.yml: rl-zoo3's tuned TD3 values for the v4 MuJoCo tasks, unchanged, under the v5 ids."""
+    import rl_zoo3
+    from stable_baselines3 import TD3
+
+    ours = yaml.safe_load((hyperparams_dir() / "td3.yml").read_text())
+    zoo_entries = yaml.safe_load((Path(rl_zoo3.__file__).parent / "hyperparams" / "td3.yml").read_text())
+    signature = inspect.signature(TD3.__init__).parameters
+    assert {"Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"} <= set(ours)
+    for env_id, entry in ours.items():
+        assert entry == zoo_entries[env_id.replace("-v5", "-v4")], env_id
+        assert not set(entry) - ZOO_KEYS - set(signature) - {"noise_type", "noise_std"}, env_id
+    assert default_conf_file("td3", "Hopper-v5") == hyperparams_dir() / "td3.yml"
+    assert default_conf_file("td3", "Pendulum-v1") is None  # rl-zoo3's own td3.yml
+
+
 def test_hyperparams_folder_is_the_source_folder():
     # Editable install or source checkout: the canonical files, no copies.
     assert hyperparams_dir().resolve() == (ROOT / "hyperparams").resolve()
