@@ -278,7 +278,9 @@ def measure(model: QProp, env_id: str, seed: int, args: argparse.Namespace) -> d
     snapshot = parameter_snapshot(copy)
     batches = reference_batches(copy, args.reference_steps)
     replay_dpg, replay = replay_critic_statistics(copy, args.replay_states, args.replay_groups)
-    copy.off_policy_batch_size, copy.off_policy_window = args.replay_states, args.recent_window
+    # as the nu > 0 term draws them: QProp._replay_observations from the newest recent_window transitions
+    copy.off_policy_batch_size = args.replay_groups * (args.replay_states // args.replay_groups)
+    copy.off_policy_window = args.recent_window
     recent_dpg = deterministic_gradients(copy, copy._replay_observations(), args.replay_groups)
     frozen_check = bool(np.array_equal(snapshot, parameter_snapshot(copy)))
 
