@@ -23,6 +23,10 @@ class QPropPolicy(ActorCriticPolicy):
     ``self.optimizer`` optimises the value function only: the actor is updated by Q-Prop's own step
     (trust region or Adam) and the critic by its own optimizer, owned by the algorithm.
 
+    A features extractor shared by actor and value function (``share_features_extractor=True``, SB3's default) is
+    part of the actor (:meth:`actor_named_parameters`), as in sb3-contrib's TRPO: only the policy step moves it, so
+    the KL bound covers every parameter the policy depends on. With separate extractors, each goes with its network.
+
     Defaults follow the paper (Appendix D): policy mean 100-50-25 with tanh, critic 100-100 with ReLU
     and the action joined after the first hidden layer. SB3's ``MlpExtractor`` uses one activation for
     all layers, so the third policy layer also has a tanh (the paper leaves it linear).
@@ -74,20 +78,27 @@ class QPropPolicy(ActorCriticPolicy):
             self.value_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )
 
-    def _is_actor_parameter(self, name: str) -> bool:
-        prefixes = ["mlp_extractor.policy_net.", "action_net.", "log_std", "pi_features_extractor."]
-        if self.share_features_extractor:
-            prefixes.append("features_extractor.")
-        return any(name.startswith(prefix) for prefix in prefixes)
+    def _actor_parameter_ids(self) -> set[int]:
+        """:return: ids of the parameters mu_theta and sigma depend on: actor extractor, policy net, action net, log_std"""
+        modules = [self.pi_features_extractor, self.mlp_extractor.policy_net, self.action_net]
+        return {id(param) for module in modules for param in module.parameters()} | {id(self.log_std)}
 
     def actor_named_parameters(self) -> list[tuple[str, nn.Parameter]]:
-        """:return: (name, parameter) of the actor: mean network and log_std (the parameters Q-Prop's step changes)"""
-        return [(name, param) for name, param in self.named_parameters() if self._is_actor_parameter(name)]
+        """
+        :return: (name, parameter) of the actor, the parameters Q-Prop's policy step changes: mean network (with its
+            features extractor, also where it is shared with the value function) and log_std
+        """
+        actor_ids = self._actor_parameter_ids()
+        return [(name, param) for name, param in self.named_parameters() if id(param) in actor_ids]
 
     def value_parameters(self) -> list[nn.Parameter]:
-        """:return: Parameters of the value function V_phi"""
-        prefixes = ("mlp_extractor.value_net.", "value_net.", "vf_features_extractor.")
-        return [param for name, param in self.named_parameters() if name.startswith(prefixes)]
+        """
+        :return: Parameters of the value function V_phi: its own features extractor (none where it shares the actor's),
+            value net and value head
+        """
+        modules = [self.vf_features_extractor, self.mlp_extractor.value_net, self.value_net]
+        value_ids = {id(param) for module in modules for param in module.parameters()} - self._actor_parameter_ids()
+        return [param for _, param in self.named_parameters() if id(param) in value_ids]
 
     def mean_actions(self, obs: th.Tensor) -> th.Tensor:
         """:return: mu_theta(s), the mean of the Gaussian policy (before any clipping)"""

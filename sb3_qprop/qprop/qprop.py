@@ -64,6 +64,10 @@ class QProp(OnPolicyAlgorithm):
     The GAE advantages use the value function from before this iteration's fit, as SB3's TRPO and PPO do
     (fitting V_phi on the batch first would make the baseline depend on the batch's actions).
 
+    A features extractor shared by the actor and V_phi belongs to the actor, as in sb3-contrib's TRPO: the policy
+    step moves it under the KL bound and the value fit does not. The critic and policy steps run the policy in eval
+    mode (no dropout, batch norm on its running statistics), the value fit in train mode (see docs/qprop.md).
+
     Defaults follow the paper (Appendix D) and, where it is silent, the rllab code it ran
     (``ConjugateGradientOptimizer``: 10 CG iterations, damping 1e-5, backtracking 0.8 for 15 steps).
 
@@ -643,8 +647,15 @@ class QProp(OnPolicyAlgorithm):
         return self.eta_mode != "none" and self._n_qf_updates > 0
 
     def train(self) -> None:
-        """One Q-Prop iteration on the collected batch: critic, control variate, policy step, value function."""
-        self.policy.set_training_mode(True)
+        """
+        One Q-Prop iteration on the collected batch: critic, control variate, policy step, value function.
+
+        The critic and policy steps see the policy in eval mode, the mode it acted in (``collect_rollouts``): with
+        dropout or batch norm in the actor, mu(s') of the TD target, A_bar and the surrogate are then deterministic
+        functions of the parameters, the ratio is 1 at theta_old and the KL bound holds for the policy that acts.
+        The value fit runs in train mode; it also updates the running statistics of a shared features extractor.
+        """
+        self.policy.set_training_mode(False)
         self._update_learning_rate(self.policy.optimizer)
         assert self.replay_buffer is not None
 
@@ -671,7 +682,8 @@ class QProp(OnPolicyAlgorithm):
         else:
             kl_div = self._adam_step(actor_params, surrogate, old_distribution, observations)
 
-        # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO).
+        # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO), in train mode.
+        self.policy.set_training_mode(True)
         value_losses = []
         for _ in range(self.n_value_updates):
             for batch in self.rollout_buffer.get(self.batch_size):
@@ -749,6 +761,7 @@ class QProp(OnPolicyAlgorithm):
 
     def _batch_policy_gradient(self, eta_mode: str) -> dict[str, th.Tensor]:
         """:return: the gradient of the surrogate at the current parameters on the batch in the rollout buffer"""
+        self.policy.set_training_mode(False)  # as in train()'s policy step
         rollout_data = next(self.rollout_buffer.get(batch_size=None))
         eta, signal, scale, _ = self._policy_batch(
             rollout_data.observations, rollout_data.actions, rollout_data.advantages, eta_mode
