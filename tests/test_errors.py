@@ -1,5 +1,7 @@
 """Errors a user can cause get a clear message, raised before any work is lost."""
 
+import copy
+
 import gymnasium as gym
 import pytest
 import torch as th
@@ -86,3 +88,27 @@ def test_non_finite_env_output_stops_before_update(where):
         model.learn(32, reset_num_timesteps=False)
     # no parameter was touched by the failed iteration
     assert all(th.equal(v, params[k]) for k, v in model.policy.state_dict().items())
+
+
+def test_non_finite_gradient_in_a_later_adam_step_undoes_the_policy_update():
+    """Where the gradient of the 2nd of 3 Adam steps is not finite, the actor and its optimizer are as before."""
+    model = QProp("MlpPolicy", "Pendulum-v1", policy_update="adam", policy_gradient_steps=3, target_kl=1e6, n_steps=64, seed=0)
+    model.learn(64)
+    actor_before = {name: param.detach().clone() for name, param in model.policy.actor_named_parameters()}
+    optimizer_before = copy.deepcopy(model.actor_optimizer.state_dict()["state"])
+    surrogate, calls = model._surrogate, []
+
+    def surrogate_with_nan_at_second_call(*args):
+        objective, distribution = surrogate(*args)
+        calls.append(objective)
+        return (objective * float("nan") if len(calls) == 2 else objective), distribution
+
+    model._surrogate = surrogate_with_nan_at_second_call
+    with pytest.raises(ValueError, match="non-finite policy gradient"):
+        model.learn(64, reset_num_timesteps=False)
+    assert len(calls) == 2  # one Adam step was taken before the failing one
+    for name, param in model.policy.actor_named_parameters():
+        assert th.equal(param, actor_before[name]), name
+    state = model.actor_optimizer.state_dict()["state"]
+    assert state.keys() == optimizer_before.keys()
+    assert all(th.equal(state[k][key], optimizer_before[k][key]) for k in state for key in state[k])

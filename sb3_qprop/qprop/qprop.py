@@ -628,12 +628,23 @@ class QProp(OnPolicyAlgorithm):
         old_distribution: Distribution,
         observations: th.Tensor,
     ) -> float:
-        """``policy_gradient_steps`` Adam steps on the surrogate, stopping early beyond ``target_kl``. :return: KL"""
+        """
+        ``policy_gradient_steps`` Adam steps on the surrogate, stopping early beyond ``target_kl``. A non-finite
+        gradient at any step undoes the earlier steps (actor and optimizer state) before it raises.
+
+        :return: KL
+        """
         kl_div = 0.0
+        params_before = th.nn.utils.parameters_to_vector(actor_params).detach().clone()
+        optimizer_state_before = copy.deepcopy(self.actor_optimizer.state_dict())
         for _ in range(self.policy_gradient_steps):
             objective, _ = surrogate()
             gradients = th.autograd.grad(-objective, actor_params)
-            _check_finite(th.cat([g.flatten() for g in gradients]).cpu().numpy(), "policy gradient", self.num_timesteps)
+            flat_gradient = th.cat([g.flatten() for g in gradients])
+            if not bool(th.isfinite(flat_gradient).all()):
+                copy_flat_into(actor_params, params_before)
+                self.actor_optimizer.load_state_dict(optimizer_state_before)
+            _check_finite(flat_gradient.cpu().numpy(), "policy gradient", self.num_timesteps)
             for param, gradient in zip(actor_params, gradients, strict=True):
                 param.grad = gradient
             self.actor_optimizer.step()
