@@ -3,21 +3,26 @@
 # The critic's settings are the paper's everywhere (Gu et al., ICLR 2017, Appendix D): conservative Q-Prop
 # (eta = 1[A_hat A_bar > 0]), critic Q_w trained with Adam (lr 1e-3) on minibatches of 64, one critic step per
 # environment step, replay buffer of 1e6, soft target updates with tau = 0.001 (the paper writes 0.999 for the kept
-# fraction), trust region with KL step 0.01, gamma 0.99. The network sizes are QProp's defaults, also the paper's:
-# policy mean 100-50-25 tanh, critic Q_w 100-100 ReLU with the action joined after the first layer.
+# fraction), trust-region update. The network sizes are QProp's defaults, also the paper's: policy mean 100-50-25
+# tanh, critic Q_w 100-100 ReLU with the action joined after the first layer.
 #
-# ``default`` and the small tasks keep the paper's batch settings too: n_steps 1000 (n_envs 1, the smallest of the
-# paper's batches), GAE lambda 0.97, and QProp's defaults for CG (10 steps, damping 1e-5) and the value function.
+# Every environment of hyperparams/trpo.yml takes, for a fair comparison, each key of its TRPO entry that QProp
+# shares: the budget, VecNormalize, n_envs, n_steps, batch_size, gamma, gae_lambda, target_kl, learning_rate (the
+# value function's), the CG solve and n_critic_updates as n_value_updates. An exception needs a measured reason,
+# written beside it (there is none at present; tests/test_zoo.py checks this). TRPO's use_sde, sde_sample_freq
+# and sub_sampling_factor have no QProp counterpart. Keys that TRPO's entry leaves at TRPO's class defaults keep
+# the paper's values here: the KL step 0.01 wherever TRPO's entry sets none, and on Pendulum-v1 GAE lambda 0.97 and
+# QProp's CG defaults (10 steps, damping 1e-5).
 #
-# The seven MuJoCo benchmark tasks (Ant, HalfCheetah, Hopper, Humanoid, Reacher, Swimmer, Walker2d) use rl-zoo3's
-# tuned TRPO settings for the batch, the CG solve and the value function instead (hyperparams/trpo.yml: 2 envs x
-# 1024 steps, GAE lambda 0.95, CG damping 0.1, 25 CG steps, 20 value epochs). At 300k steps, 3 seeds, they beat
-# the paper's batch settings on Hopper, HalfCheetah and Walker2d v5 (docs/benchmarks/results.md, the
-# qprop-trpo-settings rows); the other four tasks were not measured. VecNormalize (``normalize: true``) is
-# safe for QProp: its replay buffer stores the original observations and rewards and normalises them when
-# sampling. Use ``-optimize`` to run the paper's sweep (see docs/zoo.md).
+# At 300k steps, 3 seeds, TRPO's settings beat the paper's batch settings (1000 steps, GAE lambda 0.97, QProp's CG
+# and value-function defaults) on Hopper, HalfCheetah and Walker2d v5 (docs/benchmarks/results.md, the
+# qprop-trpo-settings rows; HalfCheetah's ran with target_kl 0.01, before it took TRPO's 0.04 here). VecNormalize
+# (``normalize: true``) is safe for QProp: its replay buffer stores the original observations and rewards and
+# normalises them when sampling. Use ``-optimize`` to run the paper's sweep (see docs/zoo.md).
 
-# Any other environment with Box observation and action spaces.
+# Any other environment with Box observation and action spaces: the paper's batch settings, n_steps 1000
+# (n_envs 1, the smallest of the paper's batches), GAE lambda 0.97, and QProp's defaults for CG (10 steps,
+# damping 1e-5) and the value function.
 default: &qprop-paper
   policy: 'MlpPolicy'
   n_timesteps: !!float 1e6
@@ -34,20 +39,37 @@ default: &qprop-paper
   learning_starts: 10000
   tau: 0.001
 
-# === MuJoCo locomotion (the paper's benchmarks, here in their v5 versions) ===
-HalfCheetah-v5: &mujoco-defaults
+# From TRPO's Pendulum-v1 entry (tuned)
+Pendulum-v1:
+  <<: *qprop-paper
+  n_envs: 2
+  n_timesteps: !!float 1e5
+  n_steps: 1024
+  gamma: 0.9
+  n_value_updates: 15
+  # QProp's own: critic training from the first 1000 transitions
+  learning_starts: 1000
+
+# === MuJoCo (the paper's locomotion benchmarks, here in their v5 versions) ===
+# From TRPO's MuJoCo entries (hyperparams/trpo.yml: rl-zoo3's tuned Ant-v4 values, which its Hopper, Walker2d,
+# HalfCheetah, Swimmer and Humanoid entries share)
+Ant-v5: &mujoco-defaults
   <<: *qprop-paper
   normalize: true
-  # rl-zoo3's tuned TRPO settings for these tasks (hyperparams/trpo.yml)
   n_envs: 2
+  n_timesteps: !!float 1e6
+  batch_size: 128
   n_steps: 1024
+  gamma: 0.99
   gae_lambda: 0.95
   cg_max_steps: 25
   cg_damping: 0.1
   n_value_updates: 20
+  learning_rate: !!float 1e-3
 
-Ant-v5:
+HalfCheetah-v5:
   <<: *mujoco-defaults
+  target_kl: 0.04
 
 Hopper-v5:
   <<: *mujoco-defaults
@@ -55,8 +77,12 @@ Hopper-v5:
 Walker2d-v5:
   <<: *mujoco-defaults
 
+# gamma 0.9999 as TRPO's (and PPO's) entry. Measured (issue 10: 2 seeds, 100k steps): with gamma 0.99 QProp
+# stalled at 45 where TRPO reached 234 on average; with 0.9999 the same runs reached 162 and 199 (the second
+# fell back to 45 at its last evaluation).
 Swimmer-v5:
   <<: *mujoco-defaults
+  gamma: 0.9999
 
 # The paper trained Humanoid for about 1e7 steps; 2e6 is rl-zoo3's TRPO budget for Humanoid
 # (pass -n to train longer).
@@ -64,24 +90,18 @@ Humanoid-v5:
   <<: *mujoco-defaults
   n_timesteps: !!float 2e6
 
+# trpo.yml gives Reacher and the inverted pendulums its MuJoCo defaults (rl-zoo3 has no TRPO entry for them),
+# with their own budgets; so does this file.
 Reacher-v5:
   <<: *mujoco-defaults
 
-# === Small tasks: short budgets, critic training from the first 1000 transitions ===
 InvertedPendulum-v5:
-  <<: *qprop-paper
-  normalize: true
+  <<: *mujoco-defaults
   n_timesteps: !!float 2e5
+  # QProp's own: critic training from the first 1000 transitions
   learning_starts: 1000
 
 InvertedDoublePendulum-v5:
-  <<: *qprop-paper
-  normalize: true
+  <<: *mujoco-defaults
   n_timesteps: !!float 5e5
-  learning_starts: 1000
-
-Pendulum-v1:
-  <<: *qprop-paper
-  normalize: true
-  n_timesteps: !!float 1e5
   learning_starts: 1000

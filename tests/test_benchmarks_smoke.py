@@ -13,7 +13,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 ENV_ID = "Pendulum-v1"
 # 1500 steps of Pendulum-v1 (three evaluations of 2 episodes), with small batches: QProp and TRPO 256 steps per env
-# (TRPO's YAML has 2 envs), PPO 128 (4 envs); QProp trains its critic from the first batch on. The variants replace
+# (their YAMLs have 2 envs), PPO 128 (4 envs); QProp trains its critic from the first batch on. The variants replace
 # the plain QProp run: qprop-none (no control variate) and qprop-conservative (QProp's default).
 RUN_ARGS = [
     "--algos", "qprop", "ppo", "trpo",
@@ -85,7 +85,7 @@ def test_result_files(results: Path) -> None:
         assert all(length == 200 for length in episodes["lengths"])  # Pendulum-v1 always truncates at 200
         # Lockstep sub-envs: an episode ends at n_envs times its sub-env's step count.
         assert episodes["timesteps"][0] == 200 * result["n_envs"]
-        assert result["n_envs"] == {"qprop": 1, "ppo": 4, "trpo": 2}[algo]
+        assert result["n_envs"] == {"qprop": 2, "ppo": 4, "trpo": 2}[algo]
         assert result["wall_time_s"] > 0
         assert f"--algo {algo} --env {ENV_ID} -n 1500 --seed 0" in result["command"]
         assert "benchmarks/run.py" in result["runner_command"]
@@ -110,7 +110,7 @@ def test_analyze(results: Path, tmp_path: Path) -> None:
     assert "\npython benchmarks/run.py --algos qprop ppo trpo " in table and sys.executable not in table
     assert f"\npython -m sb3_qprop.zoo train --algo ppo --env {ENV_ID} -n 1500 --seed 0 -f {results}/runs/" in table
     # Any return crosses the threshold -100000: at the first eval (500 steps).
-    # Training episodes completed by then: 2 of QProp's one env (200 steps each), none of PPO's 4 envs yet (800 steps).
+    # Training episodes completed by then: one of each of QProp's 2 envs (at 400 steps), none of PPO's 4 envs yet (800).
     assert f"| {ENV_ID} | -100000 | qprop-none | 1 |" in table
     assert f"| {ENV_ID} | -100000 | ppo | 1 |" in table
     assert "| 500 | 2 | 1/1 |" in table and "| 500 | 0 | 1/1 |" in table

@@ -15,6 +15,8 @@ from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 from rl_zoo3.utils import ALGOS
 from sb3_contrib import TRPO
 from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_qprop import QProp
 from sb3_qprop.zoo import add_default_conf_file, default_conf_file, hyperparams_dir, register
@@ -33,25 +35,32 @@ ENVS = [
     "InvertedDoublePendulum-v5",
     "Pendulum-v1",
 ]
-MUJOCO_BENCHMARK_ENVS = {"Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "Reacher-v5", "Swimmer-v5", "Walker2d-v5"}
-# The batch, CG and value-function settings that qprop.yml's MuJoCo entries take from trpo.yml: QProp key -> TRPO key
-TRPO_BATCH_KEYS = {
-    "n_envs": "n_envs",
-    "n_steps": "n_steps",
-    "gae_lambda": "gae_lambda",
-    "cg_max_steps": "cg_max_steps",
-    "cg_damping": "cg_damping",
-    "n_value_updates": "n_critic_updates",
-}
 CLASSES = {"qprop": QProp, "ppo": PPO, "trpo": TRPO}
 # Keys of an rl-zoo3 YAML entry that ExperimentManager consumes instead of passing them to the algorithm.
 ZOO_KEYS = {"n_timesteps", "normalize", "n_envs", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback", "env_kwargs"}
+# rl-zoo3's values of its keys that an entry leaves out (the others default to nothing).
+ZOO_DEFAULTS = {"normalize": False, "n_envs": 1}
+# Every key of a trpo.yml entry that QProp shares, as QProp key -> TRPO key: qprop.yml gives every env of trpo.yml
+# TRPO's value of each, except the QPROP_TRPO_EXCEPTIONS. A key that TRPO's entry leaves out binds only for the
+# zoo's own keys (ZOO_DEFAULTS); other left-out keys are at TRPO's untuned class defaults and QProp keeps its own.
+SAME_NAME_KEYS = [
+    *sorted(ZOO_KEYS), "policy", "policy_kwargs", "n_steps", "batch_size", "gamma", "gae_lambda", "target_kl",
+    "learning_rate", "normalize_advantage", "cg_max_steps", "cg_damping", "line_search_shrinking_factor",
+    "line_search_max_iter",
+]  # fmt: skip
+QPROP_FROM_TRPO = {**{key: key for key in SAME_NAME_KEYS}, "n_value_updates": "n_critic_updates"}
+# TRPO's keys without a QProp counterpart: gSDE, and the subsampled batch of the Fisher-vector products.
+TRPO_ONLY_KEYS = {"use_sde", "sde_sample_freq", "sub_sampling_factor"}
+# (env, QProp key) -> the measured reason why qprop.yml departs from TRPO's value there. None at present.
+QPROP_TRPO_EXCEPTIONS: dict[tuple[str, str], str] = {}
 
 # Tiny runs: 1024 steps of Pendulum-v1 in batches of 256 (one env), evaluated twice.
 ENV = "Pendulum-v1"
 TINY = ["--env", ENV, "-n", "1024", "--eval-freq", "512", "--eval-episodes", "2", "--num-threads", "1", "--seed", "0"]
 TINY_HYPERPARAMS = ["n_steps:256", "n_envs:1"]
-QPROP_TINY_HYPERPARAMS = [*TINY_HYPERPARAMS, "learning_starts:256"]
+# QProp: critic training from the first batch, and VecNormalize (not in Pendulum's entry) so that the zoo runs cover
+# the replay buffer's normalisation and enjoy's loading of the statistics.
+QPROP_TINY_HYPERPARAMS = [*TINY_HYPERPARAMS, "learning_starts:256", "normalize:True"]
 PIPE = dict(stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
 SUBPROCESS_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
 
@@ -94,9 +103,14 @@ def test_register():
     assert HYPERPARAMS_CONVERTER["qprop"]({"n_steps": 1000}) == {"n_steps": 1000}
 
 
+def load_hyperparams(algo: str) -> dict:
+    """:return: this package's ``<algo>.yml``, entry by entry"""
+    return yaml.safe_load((hyperparams_dir() / f"{algo}.yml").read_text())
+
+
 @pytest.mark.parametrize("algo", list(CLASSES))
 def test_hyperparams_cover_envs(algo):
-    entries = yaml.safe_load((hyperparams_dir() / f"{algo}.yml").read_text())
+    entries = load_hyperparams(algo)
     signature = inspect.signature(CLASSES[algo].__init__).parameters
     for env_id in ENVS:
         assert env_id in entries, f"{env_id} missing in {algo}.yml"
@@ -104,22 +118,45 @@ def test_hyperparams_cover_envs(algo):
         assert entry["policy"] == "MlpPolicy" and entry["n_timesteps"] > 0
         unknown = set(entry) - ZOO_KEYS - set(signature)
         assert not unknown, f"{algo}.yml, {env_id}: {unknown} are not {CLASSES[algo].__name__} arguments"
-    if algo == "qprop":
-        trpo_entries = yaml.safe_load((hyperparams_dir() / "trpo.yml").read_text())
-        for env_id in ["default", *ENVS]:
-            entry = entries[env_id]
-            # The critic's settings are the paper's everywhere (Appendix D)
-            paper = dict(gamma=0.99, target_kl=0.01, qf_learning_rate=1e-3, qf_batch_size=64, qf_updates_ratio=1.0)
-            paper.update(buffer_size=1_000_000, tau=0.001, eta_mode="conservative", policy_update="trpo")
-            assert {key: entry[key] for key in paper} == paper, env_id
-            if env_id in MUJOCO_BENCHMARK_ENVS:  # the batch, CG and value settings of TRPO's tuned entry
-                assert {key: entry[key] for key in TRPO_BATCH_KEYS} == {
-                    key: trpo_entries[env_id][trpo_key] for key, trpo_key in TRPO_BATCH_KEYS.items()
-                }, env_id
-            else:  # the paper's batch, QProp's defaults for the CG solve and the value function
-                assert entry["n_steps"] == 1000 and entry["gae_lambda"] == 0.97, env_id
-                unset = set(TRPO_BATCH_KEYS) - {"n_steps", "gae_lambda"}
-                assert not unset & set(entry), env_id
+
+
+def test_qprop_hyperparams_are_the_papers_critic_settings():
+    entries = load_hyperparams("qprop")
+    # The critic's settings are the paper's everywhere (Appendix D)
+    paper = dict(qf_learning_rate=1e-3, qf_batch_size=64, qf_updates_ratio=1.0, buffer_size=1_000_000, tau=0.001)
+    paper.update(eta_mode="conservative", policy_update="trpo")
+    for env_id, entry in entries.items():
+        assert {key: entry[key] for key in paper} == paper, env_id
+    # Other envs: the paper's batch and trust region, QProp's defaults for the CG solve and the value function
+    default = entries["default"]
+    assert (default["n_steps"], default["gae_lambda"], default["gamma"], default["target_kl"]) == (1000, 0.97, 0.99, 0.01)
+    assert not {"n_envs", "normalize", "cg_max_steps", "cg_damping", "n_value_updates"} & set(default)
+
+
+def test_qprop_hyperparams_take_trpos_settings():
+    """Every env of trpo.yml: qprop.yml holds TRPO's value of every key they share, or a measured exception."""
+    entries, trpo_entries = load_hyperparams("qprop"), load_hyperparams("trpo")
+    defaults = {name: p.default for name, p in inspect.signature(QProp.__init__).parameters.items()} | ZOO_DEFAULTS
+    assert set(QPROP_FROM_TRPO) <= set(defaults) | ZOO_KEYS
+    for env_id, trpo_entry in trpo_entries.items():
+        assert set(trpo_entry) <= set(QPROP_FROM_TRPO.values()) | TRPO_ONLY_KEYS, f"{env_id}: map the new TRPO keys"
+        for key, trpo_key in QPROP_FROM_TRPO.items():
+            if trpo_key not in trpo_entry and trpo_key not in ZOO_DEFAULTS:
+                continue  # TRPO's class default, not tuned
+            trpo_value = trpo_entry.get(trpo_key, ZOO_DEFAULTS.get(trpo_key))
+            qprop_value = entries[env_id].get(key, defaults.get(key))
+            if (env_id, key) in QPROP_TRPO_EXCEPTIONS:
+                assert qprop_value != trpo_value, f"{env_id}, {key}: the exception is stale"
+            else:
+                assert qprop_value == trpo_value, f"{env_id}, {key}: qprop.yml {qprop_value!r}, trpo.yml {trpo_value!r}"
+
+
+def test_qprop_constructs_from_every_entry():
+    for env_id, entry in load_hyperparams("qprop").items():
+        env = make_vec_env("Pendulum-v1" if env_id == "default" else env_id, n_envs=entry.get("n_envs", 1))
+        env = VecNormalize(env) if entry.get("normalize") else env
+        QProp(env=env, **{key: value for key, value in entry.items() if key not in ZOO_KEYS})
+        env.close()
 
 
 def test_hyperparams_folder_is_the_source_folder():
