@@ -68,6 +68,10 @@ class QProp(OnPolicyAlgorithm):
     The GAE advantages use the value function from before this iteration's fit, as SB3's TRPO and PPO do
     (fitting V_phi on the batch first would make the baseline depend on the batch's actions).
 
+    A features extractor shared by the actor and V_phi belongs to the actor, as in sb3-contrib's TRPO: the policy
+    step moves it under the KL bound and the value fit does not. The critic and policy steps run the policy in eval
+    mode (no dropout, batch norm on its running statistics), the value fit in train mode (see docs/qprop.md).
+
     Defaults follow the paper (Appendix D) and, where it is silent, the rllab code it ran
     (``ConjugateGradientOptimizer``: 10 CG iterations, damping 1e-5, backtracking 0.8 for 15 steps).
 
@@ -767,12 +771,23 @@ class QProp(OnPolicyAlgorithm):
         old_distribution: Distribution,
         observations: th.Tensor,
     ) -> float:
-        """``policy_gradient_steps`` Adam steps on the surrogate, stopping early beyond ``target_kl``. :return: KL"""
+        """
+        ``policy_gradient_steps`` Adam steps on the surrogate, stopping early beyond ``target_kl``. A non-finite
+        gradient at any step undoes the earlier steps (actor and optimizer state) before it raises.
+
+        :return: KL
+        """
         kl_div = 0.0
+        params_before = th.nn.utils.parameters_to_vector(actor_params).detach().clone()
+        optimizer_state_before = copy.deepcopy(self.actor_optimizer.state_dict())
         for _ in range(self.policy_gradient_steps):
             objective, _ = surrogate()
             gradients = th.autograd.grad(-objective, actor_params)
-            _check_finite(th.cat([g.flatten() for g in gradients]).cpu().numpy(), "policy gradient", self.num_timesteps)
+            flat_gradient = th.cat([g.flatten() for g in gradients])
+            if not bool(th.isfinite(flat_gradient).all()):
+                copy_flat_into(actor_params, params_before)
+                self.actor_optimizer.load_state_dict(optimizer_state_before)
+            _check_finite(flat_gradient.cpu().numpy(), "policy gradient", self.num_timesteps)
             for param, gradient in zip(actor_params, gradients, strict=True):
                 param.grad = gradient
             self.actor_optimizer.step()
@@ -786,8 +801,15 @@ class QProp(OnPolicyAlgorithm):
         return self.eta_mode != "none" and self._n_qf_updates > 0
 
     def train(self) -> None:
-        """One Q-Prop iteration on the collected batch: critic, control variate, policy step, value function."""
-        self.policy.set_training_mode(True)
+        """
+        One Q-Prop iteration on the collected batch: critic, control variate, policy step, value function.
+
+        The critic and policy steps see the policy in eval mode, the mode it acted in (``collect_rollouts``): with
+        dropout or batch norm in the actor, mu(s') of the TD target, A_bar and the surrogate are then deterministic
+        functions of the parameters, the ratio is 1 at theta_old and the KL bound holds for the policy that acts.
+        The value fit runs in train mode; it also updates the running statistics of a shared features extractor.
+        """
+        self.policy.set_training_mode(False)
         self._update_learning_rate(self.policy.optimizer)
         assert self.replay_buffer is not None
 
@@ -834,7 +856,8 @@ class QProp(OnPolicyAlgorithm):
                 kl_replay = kl_divergence(new_replay_distribution, old_replay_distribution).mean().item()
             self.logger.record("train/kl_divergence_replay", kl_replay)
 
-        # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO).
+        # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO), in train mode.
+        self.policy.set_training_mode(True)
         value_losses = []
         for _ in range(self.n_value_updates):
             for batch in self.rollout_buffer.get(self.batch_size):
@@ -923,6 +946,7 @@ class QProp(OnPolicyAlgorithm):
 
     def _batch_policy_gradient(self, eta_mode: str, nu: float = 0.0) -> dict[str, th.Tensor]:
         """:return: the gradient of the surrogate at the current parameters on the batch in the rollout buffer"""
+        self.policy.set_training_mode(False)  # as in train()'s policy step
         replay_observations = None
         if nu > 0:
             replay_observations = self._estimate_replay_observations
