@@ -338,27 +338,35 @@ class SnapshotCallback(BaseCallback):
         self.pending = sorted(snapshots)
         self.env_id, self.seed, self.args = env_id, seed, args
         self.results: dict[str, dict[str, Any]] = {}
-        self.start = time.perf_counter()
-        self.measure_s = 0.0  # measurement time, not counted as training
+        self.start = time.perf_counter(), time.process_time()  # wall-clock and CPU seconds of this process
+        self.measure_s = [0.0, 0.0]  # measurement time (wall, CPU), not counted as training
+
+    def train_seconds(self) -> tuple[float, float]:
+        """:return: wall-clock and CPU seconds since the start, without the measurements"""
+        now = time.perf_counter(), time.process_time()
+        return now[0] - self.start[0] - self.measure_s[0], now[1] - self.start[1] - self.measure_s[1]
 
     def _measure_due(self) -> None:
         while self.pending and self.num_timesteps >= self.pending[0]:
             snapshot = self.pending.pop(0)
-            start = time.perf_counter()
-            train_s = start - self.start - self.measure_s
+            start = time.perf_counter(), time.process_time()
+            train_s, train_cpu_s = self.train_seconds()
             fingerprint = hashlib.sha256(parameter_snapshot(self.model).tobytes()).hexdigest()[:16]
             returns = [info["r"] for info in self.model.ep_info_buffer or []]
             with preserved_random_state():
                 result = measure(self.model, self.env_id, self.seed, self.args)
-            self.measure_s += time.perf_counter() - start
+            measure_s = time.perf_counter() - start[0], time.process_time() - start[1]
+            self.measure_s = [total + seconds for total, seconds in zip(self.measure_s, measure_s, strict=True)]
             self.results[str(snapshot)] = {
                 "timesteps": self.num_timesteps,
                 "train_s": train_s,
+                "train_cpu_s": train_cpu_s,
                 "train_return_mean": float(np.mean(returns)) if returns else None,
                 "train_return_episodes": len(returns),
                 "fingerprint": fingerprint,
                 **result,
-                "measure_s": time.perf_counter() - start,
+                "measure_s": measure_s[0],
+                "measure_cpu_s": measure_s[1],
             }
             print(f"  snapshot {snapshot}: {summary_line(self.results[str(snapshot)])}", flush=True)
 
@@ -376,7 +384,8 @@ def summary_line(row: dict[str, Any]) -> str:
     """:return: one line of a snapshot's main numbers, for the log"""
     gradients = row["gradients"]
     return (
-        f"{row['timesteps']} steps, train {row['train_s']:.0f} s, measure {row['measure_s']:.0f} s, "
+        f"{row['timesteps']} steps, train {row['train_s']:.0f} s ({row['train_cpu_s']:.0f} s CPU), "
+        f"measure {row['measure_s']:.0f} s, "
         "cos DPG (mean-net) " + ", ".join(f"{key[4:]} {gradients[key]['cosine_mean_net']:.3f}" for key in DPG_KINDS) + ", "
         f"one GAE batch {gradients['gae_batch']['row_cosine_mean']:.3f}, corr {row['correlation']['pooled']:.3f}, "
         f"Q {row['critic']['replay']['q_mean']:.3g}, TD {row['critic']['replay']['td_loss']:.3g}, frozen {row['frozen_check']}"
@@ -402,8 +411,8 @@ def train_and_measure(env_id: str, option: str, args: argparse.Namespace) -> dic
     )
     callback = SnapshotCallback(args.snapshots, env_id, args.seed + 1, args)
     model.learn(args.train_steps, callback=callback)
-    train_s = time.perf_counter() - callback.start - callback.measure_s
-    return {"train_s": train_s, "timesteps": model.num_timesteps, "snapshots": callback.results}
+    train_s, train_cpu_s = callback.train_seconds()
+    return {"train_s": train_s, "train_cpu_s": train_cpu_s, "timesteps": model.num_timesteps, "snapshots": callback.results}
 
 
 def optional(value: float | None, spec: str = ".3f") -> str:
@@ -434,15 +443,16 @@ def env_tables(result: dict, env_id: str) -> list[str]:
     lines = [
         f"### {env_id}",
         "",
-        f"| option | steps | train s | train return | {dpg_headers} | cos one GAE batch (LOO) | corr(A_hat, A_bar) | "
-        "Q mean | TD loss |",
+        f"| option | steps | train s: wall (CPU) | train return | {dpg_headers} | cos one GAE batch (LOO) | "
+        "corr(A_hat, A_bar) | Q mean | TD loss |",
         "|---|---|---|---|" + "---|" * len(DPG_KINDS) + "---|---|---|---|",
     ]
     for option, _, row in snapshot_rows(result, env_id):
         gradients, critic = row["gradients"], row["critic"]["replay"]
         cells = " | ".join(cosine_cell(gradients[key]) for key in DPG_KINDS)
         lines.append(
-            f"| {option} | {row['timesteps']} | {row['train_s']:.0f} | {optional(row['train_return_mean'], '.0f')} | "
+            f"| {option} | {row['timesteps']} | {row['train_s']:.0f} ({row['train_cpu_s']:.0f}) | "
+            f"{optional(row['train_return_mean'], '.0f')} | "
             f"{cells} | {gradients['gae_batch']['row_cosine_mean']:.3f} ± {gradients['gae_batch']['row_cosine_std']:.3f} | "
             f"{row['correlation']['pooled']:.3f} | {critic['q_mean']:.3g} | {critic['td_loss']:.3g} |"
         )
@@ -501,7 +511,7 @@ def reading(result: dict) -> list[str]:
             "true gradient; it is itself noisy and can leave [-1, 1])."
         )
         correlations = [row["correlation"]["pooled"] for row in last.values()]
-        times = {option: row["train_s"] for option, row in last.items()}
+        times = {option: row["train_cpu_s"] for option, row in last.items()}
         base = times.get("paper")
         time_text = ", ".join(
             f"{option} {seconds:.0f} s" + (f" ({seconds / base:.1f} x paper)" if base else "")
@@ -509,7 +519,7 @@ def reading(result: dict) -> list[str]:
         )
         lines.append(
             f"- {env_id}: corr(A_hat, A_bar) on the reference batches between {min(correlations):.3f} and "
-            f"{max(correlations):.3f} across the options; training time {time_text}."
+            f"{max(correlations):.3f} across the options; CPU seconds of training up to the last snapshot: {time_text}."
         )
     lines.append(
         "- One seed, one training run per option and env: the runs differ in their critic and, through the control "
@@ -546,17 +556,18 @@ def to_markdown(result: dict) -> str:
         "",
         "Cosines are to the reference g*, over all actor parameters / over the mean network only (the DPG has no "
         f"log_std component), with the 95% bootstrap interval of the mean-network cosine ({setup['n_bootstrap']} "
-        "resamples of the reference batches, paired with the batch DPG; the replay groups resampled independently). "
-        "cos one GAE batch (LOO): one reference batch's own GAE estimate against the mean of the other batches (mean "
-        "± std over batches, mean network), what one training batch gives without the critic. corr(A_hat, A_bar): "
-        "pooled over the reference batches. Q mean and TD loss: Q_w(s, a) and the MSE to the option's own target on "
-        "the replay transitions, in VecNormalize's reward scale. train s: wall-clock seconds of training up to the "
-        "snapshot (measurement excluded); train return: mean of the last 100 training episodes (stochastic policy, "
-        "raw reward). Second table: the reference's size and the cosine between its halves, the per-batch (per-group) "
-        "spread of the DPG cosines, cosines corrected for the reference's noise, corr per batch, the mean Q_w(s, a) "
-        "and GAE lambda-return on the reference batches (an overestimation hint, not a measure: the lambda-return "
-        "bootstraps from V_phi), the last training iteration's logged critic loss and Q, and whether the measurement "
-        "left every parameter and statistic unchanged.",
+        "resamples of the reference batches, paired with the batch DPG; the replay groups resampled independently). cos"
+        " one GAE batch (LOO): one reference batch's own GAE estimate against the mean of the other batches (mean ± std"
+        " over batches, mean network), what one training batch gives without the critic. corr(A_hat, A_bar): pooled "
+        "over the reference batches. Q mean and TD loss: Q_w(s, a) and the MSE to the option's own target on the replay"
+        " transitions, in VecNormalize's reward scale. train s: wall-clock seconds of training up to the snapshot "
+        "(measurement excluded) and, in brackets, the CPU seconds of the process in that time (a cost measure that the "
+        "other jobs on a shared machine do not inflate); train return: mean of the last 100 training episodes "
+        "(stochastic policy, raw reward). Second table: the reference's size and the cosine between its halves, the "
+        "per-batch (per-group) spread of the DPG cosines, cosines corrected for the reference's noise, corr per batch, "
+        "the mean Q_w(s, a) and GAE lambda-return on the reference batches (an overestimation hint, not a measure: the "
+        "lambda-return bootstraps from V_phi), the last training iteration's logged critic loss and Q, and whether the "
+        "measurement left every parameter and statistic unchanged.",
         "",
     ]
     for env_id in setup["envs"]:
@@ -625,7 +636,7 @@ def main(argv: list[str] | None = None) -> None:
         "complete": False,
         "setup": {
             "envs": args.envs,
-            "options": {option: OPTIONS[option] for option in args.options},
+            "options": {option: OPTIONS[option] for option in OPTIONS if option in args.options},  # report order
             "settings": SETTINGS,
             "train_steps": args.train_steps,
             "snapshots": args.snapshots,
@@ -646,8 +657,9 @@ def main(argv: list[str] | None = None) -> None:
         "machine": machine_info(),
     }
     args.output.mkdir(parents=True, exist_ok=True)
-    for env_id in args.envs:
-        for option in args.options:
+    # option by option, in the order given: an interrupted benchmark has every env of the first options
+    for option in args.options:
+        for env_id in args.envs:
             print(f"{env_id} {option}", flush=True)
             results[env_id][option] = train_and_measure(env_id, option, args)
             # after every run, so that an interrupted benchmark keeps what it measured (see --from-json)
