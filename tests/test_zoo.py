@@ -20,7 +20,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_qprop import QProp
 from sb3_qprop.zoo import add_default_conf_file, default_conf_file, hyperparams_dir, register
-from sb3_qprop.zoo.hyperparams_opt import N_STEPS_CHOICES_ENV, sample_qprop_params
+from sb3_qprop.zoo.hyperparams_opt import N_STEPS_CHOICES_ENV, convert_qprop_params, sample_qprop_params
 
 ROOT = Path(__file__).resolve().parents[1]
 ENVS = [
@@ -159,6 +159,22 @@ def test_qprop_constructs_from_every_entry():
         env.close()
 
 
+def test_td3_reference_entries_are_rl_zoo3s():
+    """hyperparams/td3.yml: rl-zoo3's tuned TD3 values for the v4 MuJoCo tasks, unchanged, under the v5 ids."""
+    import rl_zoo3
+    from stable_baselines3 import TD3
+
+    ours = yaml.safe_load((hyperparams_dir() / "td3.yml").read_text())
+    zoo_entries = yaml.safe_load((Path(rl_zoo3.__file__).parent / "hyperparams" / "td3.yml").read_text())
+    signature = inspect.signature(TD3.__init__).parameters
+    assert {"Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"} <= set(ours)
+    for env_id, entry in ours.items():
+        assert entry == zoo_entries[env_id.replace("-v5", "-v4")], env_id
+        assert not set(entry) - ZOO_KEYS - set(signature) - {"noise_type", "noise_std"}, env_id
+    assert default_conf_file("td3", "Hopper-v5") == hyperparams_dir() / "td3.yml"
+    assert default_conf_file("td3", "Pendulum-v1") is None  # rl-zoo3's own td3.yml
+
+
 def test_hyperparams_folder_is_the_source_folder():
     # Editable install or source checkout: the canonical files, no copies.
     assert hyperparams_dir().resolve() == (ROOT / "hyperparams").resolve()
@@ -182,16 +198,28 @@ def test_default_conf_file():
 def test_sampler_covers_the_paper_sweep(monkeypatch):
     monkeypatch.delenv(N_STEPS_CHOICES_ENV, raising=False)
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
-    study.optimize(lambda trial: float(len(sample_qprop_params(trial, 1, 1, {}))), n_trials=1)
-    choices = {name: tuple(dist.choices) for name, dist in study.trials[0].distributions.items()}  # type: ignore[attr-defined]
+    study.optimize(lambda trial: float(len(sample_qprop_params(trial, 1, 1, {}))), n_trials=20)
+    choices = {
+        name: tuple(dist.choices)  # type: ignore[attr-defined]
+        for trial in study.trials
+        for name, dist in trial.distributions.items()
+    }
     assert choices == {
         "n_steps": (1000, 5000, 25000),
         "target_kl": (0.1, 0.01, 0.001),
-        "qf_learning_rate": (1e-3, 1e-4),
+        "qf_learning_rate": (1e-3, 1e-4),  # for the paper's critic; TD3's has its own
         "qf_updates_ratio": (0.1, 0.5, 1.0),
         "eta_mode": ("conservative", "aggressive", "standard"),
+        "critic": ("paper", "td3"),
+        "nu": ("0.0", "0.2", "0.5", "1.0", "auto"),
     }
-    QProp("MlpPolicy", ENV, **sample_qprop_params(optuna.trial.FixedTrial(study.trials[0].params), 1, 1, {}))
+    for trial in study.trials:
+        QProp("MlpPolicy", ENV, **sample_qprop_params(optuna.trial.FixedTrial(trial.params), 1, 1, {}))
+    td3 = sample_qprop_params(optuna.trial.FixedTrial({**study.trials[0].params, "critic": "td3", "nu": "0.5"}), 1, 1, {})
+    assert td3["nu"] == 0.5 and td3["policy_kwargs"]["n_critics"] == 2 and td3["qf_learning_rate"] == 3e-4
+    assert convert_qprop_params({"critic": "td3", "nu": "auto"})["nu"] == "auto"
+    with pytest.raises(ValueError, match="critic preset"):
+        convert_qprop_params({"critic": "sac"})
     monkeypatch.setenv(N_STEPS_CHOICES_ENV, "128,256")
     params = sample_qprop_params(optuna.trial.FixedTrial({**study.trials[0].params, "n_steps": 128}), 1, 1, {})
     assert params["n_steps"] == 128

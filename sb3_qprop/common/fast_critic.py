@@ -48,15 +48,22 @@ def _weights_and_biases(qf: QNetwork) -> list[th.Tensor]:
     return [tensor for layer in linear_layers for tensor in (layer.weight, layer.bias)]
 
 
-def supports_fused_update(qf: nn.Module, optimizer: th.optim.Optimizer) -> bool:
+def supports_fused_update(qfs: nn.Module | list[nn.Module], optimizer: th.optim.Optimizer) -> bool:
     """
-    :return: whether the fused trainer handles this critic and optimizer: a :class:`QNetwork` of Linear + ReLU layers
-        and a plain ``torch.optim.Adam`` (one parameter group, no weight decay, amsgrad or maximize)
+    :param qfs: the critic, or the critics of a clipped double-Q ensemble (all trained by ``optimizer``)
+    :return: whether the fused trainer handles these critics and optimizer: :class:`QNetwork` of Linear + ReLU layers,
+        all of one architecture, and a plain ``torch.optim.Adam`` over all their parameters (one parameter group, no
+        weight decay, amsgrad or maximize)
     """
-    if not isinstance(qf, QNetwork):
+    qfs = [qfs] if isinstance(qfs, nn.Module) else list(qfs)
+    if not all(isinstance(qf, QNetwork) for qf in qfs):
         return False
-    activations = [module for module in [*qf.obs_net, *qf.joint_net] if not isinstance(module, nn.Linear)]
-    if not all(type(module) is nn.ReLU for module in activations):
+    for qf in qfs:
+        activations = [module for module in [*qf.obs_net, *qf.joint_net] if not isinstance(module, nn.Linear)]
+        if not all(type(module) is nn.ReLU for module in activations):
+            return False
+    shapes = [[tensor.shape for tensor in _weights_and_biases(qf)] for qf in qfs]
+    if any(shape != shapes[0] for shape in shapes) or len({len(qf.obs_net) for qf in qfs}) != 1:
         return False
     if type(optimizer) is not th.optim.Adam or len(optimizer.param_groups) != 1:
         return False
@@ -66,7 +73,7 @@ def supports_fused_update(qf: nn.Module, optimizer: th.optim.Optimizer) -> bool:
         and not group["amsgrad"]
         and not group["maximize"]
         and not isinstance(group["lr"], th.Tensor)
-        and len(group["params"]) == len(list(qf.parameters()))
+        and len(group["params"]) == sum(len(list(qf.parameters())) for qf in qfs)
     )
 
 
@@ -102,28 +109,41 @@ class _FlatLayers:
 class FusedCriticTrainer:
     """
     Critic steps of Eq. 13: y = r + gamma (1 - done) Q_target(s', mu(s')), loss = MSE(Q_w(s, a), y), an Adam step,
-    then target <- target + tau (online - target), without autograd and with flat buffers.
+    then target <- target + tau (online - target), without autograd and with flat buffers. With several critics
+    (TD3's clipped double-Q), y uses the minimum of their targets, each critic takes the gradient of its own MSE to
+    that y (the gradient of the sum, as :func:`~sb3_qprop.common.critic.ensemble_critic_update`), and all parameters
+    share one flat vector, one Adam kernel and one Polyak update.
 
     Create one per round of critic training, call it once per minibatch, then :meth:`write_back`. Until then the
     modules and the optimizer are untouched: dropping the trainer drops the round.
 
-    :param qf: the critic (see :func:`supports_fused_update`)
-    :param qf_target: its target network (same architecture)
+    :param qfs: the critic, or a list of critics of one architecture (see :func:`supports_fused_update`)
+    :param qf_targets: their target networks, in the same order
     :param optimizer: the critic's ``torch.optim.Adam``; its hyperparameters and state are used and updated
     :param tau: Polyak coefficient
     """
 
-    def __init__(self, qf: QNetwork, qf_target: QNetwork, optimizer: th.optim.Optimizer, tau: float):
-        assert supports_fused_update(qf, optimizer), "FusedCriticTrainer needs a ReLU QNetwork and a plain Adam"
-        self.qf, self.qf_target, self.optimizer = qf, qf_target, optimizer
+    def __init__(
+        self,
+        qfs: QNetwork | list[QNetwork],
+        qf_targets: QNetwork | list[QNetwork],
+        optimizer: th.optim.Optimizer,
+        tau: float,
+    ):
+        qfs = [qfs] if isinstance(qfs, QNetwork) else list(qfs)
+        qf_targets = [qf_targets] if isinstance(qf_targets, QNetwork) else list(qf_targets)
+        assert supports_fused_update(qfs, optimizer), "FusedCriticTrainer needs ReLU QNetworks and a plain Adam"
+        assert len(qfs) == len(qf_targets), "one target network per critic"
+        self.optimizer = optimizer
         self.tau = tau
-        self.action_layer = len(qf.obs_net) // 2
-        self.params = _weights_and_biases(qf)
-        self.target_params = _weights_and_biases(qf_target)
+        self.action_layer = len(qfs[0].obs_net) // 2
+        self.params = [tensor for qf in qfs for tensor in _weights_and_biases(qf)]
+        self.target_params = [tensor for qf in qf_targets for tensor in _weights_and_biases(qf)]
         self.online = _FlatLayers(self.params)
         self.target = _FlatLayers(self.target_params)
         self.grad_flat = th.zeros_like(self.online.flat)
         self.grads = unflatten_like(self.grad_flat, self.params)
+        self.n_critics = len(qfs)
         # Adam state: the optimizer's, flattened (zeros before its first step)
         state = [optimizer.state.get(param, {}) for param in self.params]
         if all("exp_avg" in s for s in state):
@@ -135,7 +155,7 @@ class FusedCriticTrainer:
             steps = 0.0
         # Adam's step count as the fused kernel (and torch.optim.Adam(fused=True)) keeps it: float32, on the device
         self.state_step = th.tensor(steps, dtype=th.float32, device=self.online.flat.device)
-        self.n_layers = len(self.params) // 2
+        self.n_layers = len(self.params) // (2 * self.n_critics)  # per critic
 
     def _forward(self, layers: list[tuple[th.Tensor, th.Tensor]], obs: th.Tensor, actions: th.Tensor, keep: bool):
         """:return: Q values (batch, 1), and if ``keep`` the input and ReLU output of every layer"""
@@ -171,29 +191,39 @@ class FusedCriticTrainer:
             makes them); ``next_observations`` likewise
         :param rewards: shape (batch, 1)
         :param not_done_discounts: discount * (1 - done), shape (batch, 1) (see :func:`critic_update`)
-        :return: the TD errors Q_w(s, a) - y before the step, shape (batch, 1)
+        :return: the TD errors Q_w(s, a) - y of the first critic before the step, shape (batch, 1)
         """
-        target_q, _, _ = self._forward(self.target.layers, next_observations, next_mean_actions, keep=False)
+        n = self.n_layers
+        target_q = None
+        for critic in range(self.n_critics):  # clipped double-Q: the minimum over the target networks
+            q, _, _ = self._forward(
+                self.target.layers[critic * n : (critic + 1) * n], next_observations, next_mean_actions, False
+            )
+            target_q = q if target_q is None else th.minimum(target_q, q)
         target = th.addcmul(rewards, not_done_discounts, target_q)
-        q_values, inputs, outputs = self._forward(self.online.layers, observations, actions, keep=True)
-        error = q_values - target
+        errors = []
+        for critic in range(self.n_critics):
+            layers, first = self.online.layers[critic * n : (critic + 1) * n], 2 * n * critic
+            q_values, inputs, outputs = self._forward(layers, observations, actions, keep=True)
+            error = q_values - target
+            errors.append(error)
 
-        # Backward pass of the MSE through the ReLU MLP, straight into the flat gradient.
-        grad_z = error * (2.0 / error.shape[0])
-        for index in range(self.n_layers - 1, -1, -1):
-            th.mm(grad_z.t(), inputs[index], out=self.grads[2 * index])
-            th.sum(grad_z, dim=0, out=self.grads[2 * index + 1])
-            if index == 0:
-                break
-            grad_input = grad_z @ self.online.views[2 * index]
-            if index == self.action_layer:
-                grad_input = grad_input[:, : grad_input.shape[1] - actions.shape[1]]
-            grad_z = _threshold_backward(grad_input, outputs[index - 1], 0)
+            # Backward pass of the MSE through the ReLU MLP, straight into the flat gradient.
+            grad_z = error * (2.0 / error.shape[0])
+            for index in range(n - 1, -1, -1):
+                th.mm(grad_z.t(), inputs[index], out=self.grads[first + 2 * index])
+                th.sum(grad_z, dim=0, out=self.grads[first + 2 * index + 1])
+                if index == 0:
+                    break
+                grad_input = grad_z @ self.online.views[first + 2 * index]
+                if index == self.action_layer:
+                    grad_input = grad_input[:, : grad_input.shape[1] - actions.shape[1]]
+                grad_z = _threshold_backward(grad_input, outputs[index - 1], 0)
 
         self._adam_step()
         # Polyak update: target <- target + tau (online - target)
         self.target.flat.lerp_(self.online.flat, self.tau)
-        return error
+        return errors[0]
 
     def _adam_step(self) -> None:
         """``torch.optim.Adam``'s update (no weight decay, amsgrad or maximize) on the flat vectors, as one fused kernel."""
