@@ -7,11 +7,34 @@ Reads every ``RESULTS/runs/*/result.json`` (finished runs only: run.py writes it
   min-max across seeds), one line per algorithm (runs without variant);
 - ``ablation_<env>.png``: the same for the variants (e.g. QProp's eta modes), for envs that have any;
 - ``table.md``: what was run, then per env and method: max average eval return (each seed's max over its evals,
-  mean ± std over seeds), final return (mean of each seed's last 3 evals, mean ± std over seeds), and the env steps
-  and training episodes to first cross the env's threshold (Gu et al., 2017, Table 1), mean ± std over the seeds
-  that crossed, with "n/N crossed" or "not reached";
+  mean ± std over seeds), the mean of the evaluation curve (see below, mean ± std over seeds), final return (mean of
+  each seed's last 3 evals, mean ± std over seeds), and the env steps and training episodes to first cross the env's
+  threshold (Gu et al., 2017, Table 1), mean ± std over the seeds that crossed, with "n/N crossed" or "not reached";
+  then the aggregate over envs (see below);
 - ``results.md``: the same header and tables, with the figures;
-- ``summary.csv``: the table's numbers, one row per (env, method).
+- ``summary.csv``: the table's numbers, one row per (env, method);
+- ``aggregate.json`` and ``aggregate.csv``: the aggregate over envs.
+
+Mean of the evaluation curve (the sample-efficiency number): the area under the eval-return curve from step 0 to the
+budget, divided by the budget. The curve is the linear interpolation of the evaluations (step, mean return), with the
+first evaluation's value held back to step 0 and the last one's held on to the budget (trapezoid rule, see
+:func:`curve_mean`). A run whose evaluations stop early (its last one within the budget is at or before
+``budget - eval_freq``, so one or more are missing) has no such number: it is left out of that column and of the
+aggregate, the cell says how many runs it holds, and the table lists the runs left out.
+
+Aggregate over envs: the statistics of rliable (Agarwal et al., 2021) as rl-zoo3's ``plot_from_file --rliable``
+computes them: per method the interquartile mean (IQM) of the normalised scores of all its runs on all envs, and the
+probability of improvement of each QProp method over TRPO and over PPO (per env, P(X > Y) + P(X = Y) / 2 over all
+pairs of runs, i.e. the Mann-Whitney U statistic over n_x n_y, averaged over envs), each with a 95% stratified
+bootstrap interval (runs resampled with replacement within each env, independently per method; percentile
+interval). The score of a run is its mean of the evaluation curve, and also its final return. Scores are normalised
+per env as rl-zoo3 does (``rl_zoo3/plots/score_normalization.py``): ``(score - low) / (high - low)``, 0 for a random
+policy and 1 for a reference performance: D4RL's random and expert scores (Fu et al., 2020) for Hopper, HalfCheetah
+and Walker2d (rl-zoo3's table has only PyBullet envs); for other envs, without ``--reference``, the lowest and the
+highest eval return of any run on that env (relative to this comparison). The aggregate covers the envs on which
+TRPO and PPO (those present) both have complete runs, and the methods with complete runs on all of them. It is
+computed here in numpy (rliable 1.2 requires arch<8, which does not import under pandas 3); tests check it against
+rliable where rliable imports.
 
 A seed crosses the threshold at its first evaluation whose mean return is >= the threshold; its episodes to threshold
 are the training episodes (from the training env's Monitor) completed by that evaluation's step. Standard
@@ -34,7 +57,7 @@ import re
 import shlex
 import sys
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +82,30 @@ THRESHOLDS = {
 
 #: Final return: mean of each seed's last this many evaluations.
 N_FINAL_EVALS = 3
+
+#: Normalisation of the aggregate, by env name without version: (score 0, score 1) = D4RL's random and expert
+#: policy scores (Fu et al., 2020, ``d4rl/infos.py``: ``REF_MIN_SCORE``, ``REF_MAX_SCORE``), recorded on the v0-v2
+#: envs, whose rewards (forward velocity, control cost, healthy reward) v5 keeps by default.
+REFERENCE_SCORES = {
+    "HalfCheetah": (-280.178953, 12135.0),
+    "Hopper": (-20.272305, 3234.3),
+    "Walker2d": (1.629008, 4592.3),
+}
+
+#: The baselines of the aggregate: the probability of improvement of each QProp method is over each of these.
+BASELINES = ["trpo", "ppo"]
+
+#: Bootstrap resamples of the aggregate's intervals (rl-zoo3's plot_from_file uses 2000 for the IQM).
+BOOTSTRAP_REPS = 2000
+
+#: Coverage of the aggregate's intervals.
+CONFIDENCE = 0.95
+
+#: Below this many runs per env the aggregate's section warns that its intervals are coarse.
+FEW_RUNS = 10
+
+#: The mark of a mean of the evaluation curve that leaves out runs whose evaluations stop early.
+INCOMPLETE_MARK = "†"
 
 ALGO_ORDER = ["qprop", "trpo", "ppo"]
 
@@ -185,14 +232,45 @@ def eval_curve(result: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     return timesteps[keep], np.asarray(result["eval"]["mean_returns"], dtype=float)[keep]
 
 
+def curve_mean(timesteps: np.ndarray, returns: np.ndarray, budget: int) -> float:
+    """
+    :param timesteps: a run's eval timesteps (increasing, within the budget)
+    :param returns: its mean eval return at each
+    :param budget: its step budget
+    :return: the mean of its evaluation curve: the area under the curve from step 0 to ``budget`` over ``budget``,
+        with the curve linear between evaluations, the first evaluation's value held back to step 0 and the last
+        one's held on to the budget (trapezoid rule); nan without evaluations. With evaluations every ``f`` steps up to
+        the budget (``K`` of them): ``(1.5 r_1 + r_2 + ... + r_{K-1} + 0.5 r_K) / K``.
+    """
+    if len(timesteps) == 0:
+        return float("nan")
+    steps = np.concatenate(([0], timesteps, [budget])).astype(float)
+    values = np.concatenate(([returns[0]], returns, [returns[-1]]))
+    return float(np.sum(np.diff(steps) * (values[1:] + values[:-1]) / 2) / budget)
+
+
+def reaches_budget(timesteps: np.ndarray, budget: int, eval_freq: int) -> bool:
+    """
+    :return: whether a run's evaluations go on to its budget: its last one within the budget is after
+        ``budget - eval_freq`` (rl-zoo3 evaluates every ``n_envs * (eval_freq // n_envs)`` steps, at most
+        ``eval_freq`` apart, so a run that went on to the budget has one there)
+    """
+    return len(timesteps) > 0 and int(timesteps[-1]) > budget - eval_freq
+
+
 def seed_stats(result: dict[str, Any], threshold: float | None) -> dict[str, Any]:
     """
-    :return: one run's max eval return, final return, and the steps and training episodes at which it first crossed
-        ``threshold`` (None if it did not)
+    :return: one run's max eval return, mean of the evaluation curve (nan if its evaluations stop early, see
+        :func:`reaches_budget`), final return, last eval step, and the steps and training episodes at which it first
+        crossed ``threshold`` (None if it did not)
     """
     timesteps, returns = eval_curve(result)
+    complete = reaches_budget(timesteps, result["steps"], result["eval_freq"])
     stats: dict[str, Any] = {
         "max_return": float(returns.max()) if len(returns) else float("nan"),
+        "curve_mean": curve_mean(timesteps, returns, result["steps"]) if complete else float("nan"),
+        "reaches_budget": complete,
+        "last_eval": int(timesteps[-1]) if len(timesteps) else None,
         "final_return": float(returns[-N_FINAL_EVALS:].mean()) if len(returns) else float("nan"),
         "steps_to_threshold": None,
         "episodes_to_threshold": None,
@@ -221,6 +299,7 @@ def summarize(results: list[dict[str, Any]], overrides: dict[str, float] | None 
         threshold = threshold_for(env, overrides)
         stats = [seed_stats(run, threshold) for run in runs]
         max_returns = [s["max_return"] for s in stats]
+        curve_means = [s["curve_mean"] for s in stats if s["reaches_budget"]]
         final_returns = [s["final_return"] for s in stats]
         steps = [s["steps_to_threshold"] for s in stats if s["steps_to_threshold"] is not None]
         episodes = [s["episodes_to_threshold"] for s in stats if s["episodes_to_threshold"] is not None]
@@ -236,6 +315,9 @@ def summarize(results: list[dict[str, Any]], overrides: dict[str, float] | None 
                 "threshold": threshold,
                 "max_return_mean": float(np.mean(max_returns)),
                 "max_return_std": std(max_returns),
+                "curve_mean_mean": float(np.mean(curve_means)) if curve_means else None,
+                "curve_mean_std": std(curve_means) if curve_means else None,
+                "n_reached_budget": len(curve_means),
                 "final_return_mean": float(np.mean(final_returns)),
                 "final_return_std": std(final_returns),
                 "n_crossed": len(steps),
@@ -245,6 +327,12 @@ def summarize(results: list[dict[str, Any]], overrides: dict[str, float] | None 
                 "episodes_to_threshold_std": std(episodes) if episodes else None,
                 "wall_time_min_mean": float(np.mean([s["wall_time_s"] for s in stats])) / 60,
                 "_max_returns": max_returns,
+                "_curve_means": curve_means,
+                "_stopped_early": [
+                    (run["name"], s["last_eval"], run["steps"])
+                    for run, s in zip(runs, stats, strict=True)
+                    if not s["reaches_budget"]
+                ],
                 "_final_returns": final_returns,
                 "_steps": steps,
                 "_episodes": episodes,
@@ -253,12 +341,34 @@ def summarize(results: list[dict[str, Any]], overrides: dict[str, float] | None 
     return rows
 
 
+def curve_mean_cell(row: dict[str, Any]) -> str:
+    """:return: a row's mean of the evaluation curve, marked with the number of runs if it leaves some out"""
+    cell = mean_std(row["_curve_means"])
+    if row["n_reached_budget"] < row["n_seeds"]:
+        cell += f" ({row['n_reached_budget']}/{row['n_seeds']} runs){INCOMPLETE_MARK}"
+    return cell
+
+
+def stopped_early_note(rows: list[dict[str, Any]]) -> str:
+    """:return: a line under a table naming the runs whose evaluations stop early, or ``""`` if there are none"""
+    runs = [run for row in rows for run in row["_stopped_early"]]
+    if not runs:
+        return ""
+    listed = ", ".join(
+        f"{name} (last eval at {'-' if last is None else f'{last:,}'} of {budget:,} steps)" for name, last, budget in runs
+    )
+    return (
+        f"{INCOMPLETE_MARK} Evaluations stop early: {listed}; left out of the mean of the evaluation curve and of the "
+        "aggregate, still counted in the other columns."
+    )
+
+
 def markdown_table(rows: list[dict[str, Any]]) -> str:
     """:return: the rows as a markdown table in the form of Table 1 (one line per env and method)"""
     lines = [
-        "| Env | Threshold | Method | Seeds | Max average return | Final return (last 3 evals) | Steps to threshold "
-        "| Episodes to threshold | Crossed | Wall time per run (min) |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| Env | Threshold | Method | Seeds | Max average return | Mean of eval curve (AUC / budget) "
+        "| Final return (last 3 evals) | Steps to threshold | Episodes to threshold | Crossed | Wall time per run (min) |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in rows:
         threshold = "-" if row["threshold"] is None else f"{row['threshold']:g}"
@@ -273,9 +383,294 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
             crossed = f"{row['n_crossed']}/{row['n_seeds']}"
         lines.append(
             f"| {row['env']} | {threshold} | {row['method']} | {row['n_seeds']} | {mean_std(row['_max_returns'])} "
-            f"| {mean_std(row['_final_returns'])} | {steps} | {episodes} | {crossed} | {row['wall_time_min_mean']:.1f} |"
+            f"| {curve_mean_cell(row)} | {mean_std(row['_final_returns'])} | {steps} | {episodes} | {crossed} "
+            f"| {row['wall_time_min_mean']:.1f} |"
         )
-    return "\n".join(lines)
+    note = stopped_early_note(rows)
+    return "\n".join(lines + (["", note] if note else []))
+
+
+def iqm(scores: np.ndarray) -> float:
+    """
+    :param scores: scores of any shape (rliable's: ``(n_runs, n_tasks)``)
+    :return: their interquartile mean: the mean of the middle half of all of them, runs and tasks pooled (the 25%
+        trimmed mean: ``scipy.stats.trim_mean(scores, 0.25, axis=None)``, rliable's ``metrics.aggregate_iqm``)
+    """
+    flat = np.sort(np.ravel(scores))
+    cut = int(0.25 * len(flat))
+    return float(flat[cut : len(flat) - cut].mean())
+
+
+def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """
+    :param scores_x: scores of method X, shape ``(n_runs_x, n_tasks)``
+    :param scores_y: scores of method Y on the same tasks, shape ``(n_runs_y, n_tasks)``
+    :return: P(X > Y): per task, the share of the pairs (run of X, run of Y) in which X scores higher, ties counting
+        half (the Mann-Whitney U statistic of X over ``n_runs_x * n_runs_y``), averaged over the tasks (rliable's
+        ``metrics.probability_of_improvement``)
+    """
+    x, y = scores_x[:, None, :], scores_y[None, :, :]
+    per_task = (x > y).mean(axis=(0, 1)) + 0.5 * (x == y).mean(axis=(0, 1))
+    return float(per_task.mean())
+
+
+def stratified_resample(scores: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """:return: ``scores`` ``(n_runs, n_tasks)`` with each task's runs drawn with replacement from that task's runs"""
+    n_runs, n_tasks = scores.shape
+    return scores[rng.integers(n_runs, size=(n_runs, n_tasks)), np.arange(n_tasks)]
+
+
+def bootstrap_interval(
+    statistic: Callable[..., float],
+    samples: Sequence[np.ndarray],
+    reps: int = BOOTSTRAP_REPS,
+    confidence: float = CONFIDENCE,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """
+    :param statistic: a function of one score matrix per sample, e.g. :func:`iqm` or :func:`probability_of_improvement`
+    :param samples: the score matrices ``(n_runs, n_tasks)``; each is resampled on its own
+    :param seed: seed of the generator (a fresh one per call, so each interval is reproducible on its own)
+    :return: the percentile interval of ``statistic`` over ``reps`` stratified bootstrap resamples, as rliable's
+        ``library.get_interval_estimates`` (``StratifiedBootstrap`` for one sample, ``StratifiedIndependentBootstrap``
+        for several, method ``percentile``)
+    """
+    rng = np.random.default_rng(seed)
+    values = [statistic(*(stratified_resample(sample, rng) for sample in samples)) for _ in range(reps)]
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(values, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def reference_scores(
+    env: str, runs: list[dict[str, Any]], references: dict[str, tuple[float, float]] | None = None
+) -> tuple[float, float, str]:
+    """
+    :param env: environment id
+    :param runs: the runs on ``env`` that the aggregate uses
+    :param references: ``(low, high)`` by env id or by name without version, checked first
+    :return: the scores that normalise to 0 and 1 on ``env``, and where they come from: ``references``, else
+        :data:`REFERENCE_SCORES`, else the lowest and the highest eval return of any of ``runs``
+    """
+    name = env.split("-v")[0]
+    references = references or {}
+    for key in (env, name):
+        if key in references:
+            return (*references[key], "--reference")
+    if name in REFERENCE_SCORES:
+        return (*REFERENCE_SCORES[name], "D4RL random / expert policy")
+    returns = np.concatenate([eval_curve(run)[1] for run in runs])
+    return float(returns.min()), float(returns.max()), "lowest / highest eval return of any run here"
+
+
+def normalise(score: float, low: float, high: float) -> float:
+    """:return: ``(score - low) / (high - low)`` (``score - low`` if ``high == low``)"""
+    return (score - low) / (high - low) if high != low else score - low
+
+
+#: The scores of a run that the aggregate uses: the key in :func:`seed_stats` and a label.
+AGGREGATE_SCORES = {"curve_mean": "Mean of eval curve", "final_return": f"Final return (last {N_FINAL_EVALS} evals)"}
+
+
+def aggregate_selection(results: list[dict[str, Any]]) -> tuple[list[str], dict[str, list[list[dict[str, Any]]]], list[str]]:
+    """
+    Choose what the aggregate covers: the envs on which every baseline present (:data:`BASELINES`) has complete runs
+    (all envs if none is present), and the methods with complete runs on each of them, each with the same number of
+    runs on every env (its lowest seeds, as rl-zoo3's plot_from_file truncates to the fewest).
+
+    :return: the envs, per method its runs ``[run][env]``, and notes on what was left out and why
+    """
+    by_method: dict[str, dict[str, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+    notes = []
+    for result in results:
+        if reaches_budget(eval_curve(result)[0], result["steps"], result["eval_freq"]):
+            by_method[method_of(result)][result["env"]].append(result)
+        else:
+            notes.append(f"{result['name']}: its evaluations stop early")
+    baselines = [method for method in BASELINES if method in by_method]
+    all_envs = sorted({env for envs in by_method.values() for env in envs})
+    envs = [env for env in all_envs if all(env in by_method[baseline] for baseline in baselines)]
+    notes += [
+        f"{env}: not run by {', '.join(b for b in baselines if env not in by_method[b])}"
+        for env in all_envs
+        if env not in envs
+    ]
+    selected: dict[str, list[list[dict[str, Any]]]] = {}
+    if not envs:
+        return envs, selected, notes
+    for method in sorted(by_method, key=method_sort_key):
+        missing = [env for env in envs if env not in by_method[method]]
+        if missing:
+            notes.append(f"{method}: no complete run on {', '.join(missing)}")
+            continue
+        per_env = [sorted(by_method[method][env], key=lambda run: run["seed"]) for env in envs]
+        n_runs = min(len(runs) for runs in per_env)
+        notes += [
+            f"{run['name']}: beyond the {n_runs} runs {method} has on every env" for runs in per_env for run in runs[n_runs:]
+        ]
+        selected[method] = [[runs[i] for runs in per_env] for i in range(n_runs)]
+    return envs, selected, notes
+
+
+def score_matrix(runs: list[list[dict[str, Any]]], key: str, normalisation: dict[str, dict[str, Any]]) -> np.ndarray:
+    """:return: the normalised score ``key`` (of :func:`seed_stats`) of each of ``runs`` ``[run][env]``, same shape"""
+    return np.array(
+        [
+            [
+                normalise(seed_stats(run, None)[key], normalisation[run["env"]]["low"], normalisation[run["env"]]["high"])
+                for run in row
+            ]
+            for row in runs
+        ]
+    )
+
+
+def aggregate(
+    results: list[dict[str, Any]],
+    references: dict[str, tuple[float, float]] | None = None,
+    reps: int = BOOTSTRAP_REPS,
+    confidence: float = CONFIDENCE,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """
+    The aggregate over envs (see the module docstring): the IQM of the normalised scores of each method and the
+    probability of improvement of each QProp method over each baseline, with stratified bootstrap intervals.
+
+    :return: what was aggregated and how (``envs``, ``methods``, ``normalisation``, ``bootstrap``, ``left_out``), the
+        statistics (``iqm``, ``probability_of_improvement``: lists of records) and the normalised scores per method
+        ``[run][env]``; with ``skipped`` (a reason) instead if there is nothing to aggregate
+    """
+    envs, selected, notes = aggregate_selection(results)
+    if not selected:
+        return {"skipped": "no method has complete runs on every env that the baselines ran", "left_out": notes}
+    normalisation, warnings = {}, []
+    for j, env in enumerate(envs):
+        env_runs = [row[j] for runs in selected.values() for row in runs]
+        low, high, source = reference_scores(env, env_runs, references)
+        normalisation[env] = {"low": low, "high": high, "source": source}
+        budgets = sorted({run["steps"] for run in env_runs})
+        if len(budgets) > 1:
+            warnings.append(f"{env}: runs of different budgets ({', '.join(f'{b:,}' for b in budgets)}) are compared")
+    scores = {
+        key: {method: score_matrix(runs, key, normalisation) for method, runs in selected.items()} for key in AGGREGATE_SCORES
+    }
+    interval = {"reps": reps, "confidence": confidence, "seed": seed}
+    iqms, improvements = [], []
+    for key, matrices in scores.items():
+        for method, matrix in matrices.items():
+            low, high = bootstrap_interval(iqm, [matrix], **interval)
+            iqms.append({"score": key, "method": method, "estimate": iqm(matrix), "ci_low": low, "ci_high": high})
+        for method, runs in selected.items():
+            if runs[0][0]["algo"] != "qprop":
+                continue
+            for baseline in (b for b in BASELINES if b in matrices):
+                pair = [matrices[method], matrices[baseline]]
+                low, high = bootstrap_interval(probability_of_improvement, pair, **interval)
+                improvements.append(
+                    {
+                        "score": key,
+                        "method": method,
+                        "baseline": baseline,
+                        "estimate": probability_of_improvement(*pair),
+                        "ci_low": low,
+                        "ci_high": high,
+                    }
+                )
+    return {
+        "envs": envs,
+        "methods": {
+            method: {"runs_per_env": len(runs), "seeds": {env: [row[j]["seed"] for row in runs] for j, env in enumerate(envs)}}
+            for method, runs in selected.items()
+        },
+        "normalisation": normalisation,
+        "scores": AGGREGATE_SCORES,
+        "bootstrap": {**interval, "kind": "stratified over envs, percentile interval"},
+        "iqm": iqms,
+        "probability_of_improvement": improvements,
+        "left_out": notes,
+        "warnings": warnings,
+        "normalised_scores": {key: {m: matrix.tolist() for m, matrix in matrices.items()} for key, matrices in scores.items()},
+    }
+
+
+def interval_text(record: dict[str, Any]) -> str:
+    """:return: ``"estimate [low, high]"`` of a statistic's record"""
+    return f"{record['estimate']:.3f} [{record['ci_low']:.3f}, {record['ci_high']:.3f}]"
+
+
+def aggregate_markdown(result: dict[str, Any]) -> str:
+    """:return: the markdown section of the aggregate (:func:`aggregate`)"""
+    lines = ["## Aggregate over envs (rliable statistics)", ""]
+    if "skipped" in result:
+        lines += [f"No aggregate: {result['skipped']}.", ""]
+        return "\n".join(lines + [f"- left out: {note}" for note in result["left_out"]] + [""])
+    boot = result["bootstrap"]
+    runs = sorted({info["runs_per_env"] for info in result["methods"].values()})
+    lines += [
+        f"Over {', '.join(result['envs'])}, with the statistics of rliable (Agarwal et al., 2021) as rl-zoo3's "
+        "`plot_from_file --rliable` computes them. Score of a run: its mean of the evaluation curve, and its final "
+        "return; normalised per env to (score - low) / (high - low), rl-zoo3's scheme: low a random policy's score, "
+        "high a reference performance, where known:",
+        "",
+        "| Env | Low (score 0) | High (score 1) | Source |",
+        "|---|---:|---:|---|",
+    ]
+    lines += [f"| {env} | {n['low']:.1f} | {n['high']:.1f} | {n['source']} |" for env, n in result["normalisation"].items()]
+    lines += [
+        "",
+        f"Intervals: {boot['confidence']:.0%} stratified bootstrap ({boot['reps']} resamples; each method's runs "
+        "resampled with replacement within each env, each method on its own; percentile interval). Runs per method "
+        f"and env: {', '.join(str(n) for n in runs)}."
+        + (
+            " With so few runs the bootstrap draws from few distinct values: the intervals are coarse (of zero width "
+            "with one run) and say how much the runs at hand vary, not how much a new seed would."
+            if runs[0] < FEW_RUNS
+            else ""
+        ),
+        "",
+        "IQM (interquartile mean over all runs and envs) of the normalised score:",
+        "",
+        "| Method | Runs per env | " + " | ".join(AGGREGATE_SCORES.values()) + " |",
+        "|---|---:|" + "---:|" * len(AGGREGATE_SCORES),
+    ]
+    by_key = {(r["score"], r["method"]): r for r in result["iqm"]}
+    for method, info in result["methods"].items():
+        cells = [interval_text(by_key[(key, method)]) for key in AGGREGATE_SCORES]
+        lines.append(f"| {method} | {info['runs_per_env']} | " + " | ".join(cells) + " |")
+    improvements = {(r["score"], r["method"], r["baseline"]): r for r in result["probability_of_improvement"]}
+    pairs = sorted(
+        {(r["method"], r["baseline"]) for r in result["probability_of_improvement"]},
+        key=lambda pair: (method_sort_key(pair[0]), BASELINES.index(pair[1])),
+    )
+    if pairs:
+        lines += [
+            "",
+            "Probability of improvement P(method > baseline): per env the share of pairs of runs in which the method "
+            "scores higher (ties half), averaged over envs; 0.5 is a tie, and it does not depend on the normalisation:",
+            "",
+            "| Method | Over | " + " | ".join(AGGREGATE_SCORES.values()) + " |",
+            "|---|---|" + "---:|" * len(AGGREGATE_SCORES),
+        ]
+        for method, baseline in pairs:
+            cells = [interval_text(improvements[(key, method, baseline)]) for key in AGGREGATE_SCORES]
+            lines.append(f"| {method} | {baseline} | " + " | ".join(cells) + " |")
+    lines += [""] + [f"- warning: {note}" for note in result["warnings"]]
+    lines += [f"- left out: {note}" for note in result["left_out"]]
+    return "\n".join([*lines, ""])
+
+
+def write_aggregate_csv(result: dict[str, Any], path: Path) -> None:
+    """Write the aggregate's statistics to ``path``, one row per (statistic, score, method[, baseline])."""
+    fields = ["statistic", "score", "method", "baseline", "estimate", "ci_low", "ci_high", "runs_per_env", "envs"]
+    with path.open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=fields)
+        writer.writeheader()
+        for statistic in ("iqm", "probability_of_improvement"):
+            for record in result.get(statistic, []):
+                runs = result["methods"][record["method"]]["runs_per_env"]
+                writer.writerow(
+                    {"statistic": statistic, "baseline": "", **record, "runs_per_env": runs, "envs": " ".join(result["envs"])}
+                )
 
 
 def aligned_curves(runs: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
@@ -378,6 +773,11 @@ def header(results: list[dict[str, Any]], band: str, overrides: dict[str, float]
         f"- Curves: mean across seeds, band {'±1 sample std' if band == 'std' else 'min-max'} across seeds",
         "- Max average return: each seed's best eval (mean over its episodes), then mean ± sample std over seeds; "
         f"final return: mean of each seed's last {N_FINAL_EVALS} evals, then mean ± std over seeds",
+        "- Mean of eval curve (the sample-efficiency number): the area under each seed's eval-return curve from 0 to "
+        "the budget, divided by the budget (trapezoid rule over the evals, the first eval's return held back to step 0 "
+        "and the last one's on to the budget; with evals every f steps up to the budget, K of them: "
+        "(1.5 r_1 + r_2 + ... + r_{K-1} + 0.5 r_K) / K), then mean ± std over seeds; a seed whose evals stop early "
+        f"(last one at or before budget - eval_freq) is left out, and the cell marked (n/N runs){INCOMPLETE_MARK}",
         "- Steps / episodes to threshold: first eval whose mean return reaches the threshold (Gu et al. 2017, Table 1; "
         "InvertedPendulum and Pendulum added), training episodes completed by then; mean ± std over the seeds that "
         "crossed",
@@ -417,10 +817,21 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
             writer.writerow({key: ("" if row[key] is None else row[key]) for key in fields})
 
 
-def analyze(results_dir: Path, out: Path, band: str = "std", overrides: dict[str, float] | None = None) -> list[Path]:
+def analyze(
+    results_dir: Path,
+    out: Path,
+    band: str = "std",
+    overrides: dict[str, float] | None = None,
+    references: dict[str, tuple[float, float]] | None = None,
+    reps: int = BOOTSTRAP_REPS,
+) -> list[Path]:
     """
-    Write figures, ``table.md``, ``results.md`` and ``summary.csv`` for the runs under ``results_dir``.
+    Write figures, ``table.md``, ``results.md``, ``summary.csv``, ``aggregate.json`` and ``aggregate.csv`` for the
+    runs under ``results_dir``.
 
+    :param overrides: reward thresholds (see :func:`threshold_for`)
+    :param references: normalisation of the aggregate (see :func:`reference_scores`)
+    :param reps: bootstrap resamples of the aggregate's intervals
     :return: the written files
     """
     results = load_results(results_dir)
@@ -457,15 +868,20 @@ def analyze(results_dir: Path, out: Path, band: str = "std", overrides: dict[str
         tables += ["## Results (Table 1 form)", "", markdown_table(main_rows), ""]
     if any(row["variant"] for row in rows):
         tables += ["## Ablation (variants, with the plain runs of the same envs)", "", markdown_table(variant_rows), ""]
+    summary = aggregate(results, references, reps)
+    tables.append(aggregate_markdown(summary))
     head = header(results, band, overrides)
     (out / "table.md").write_text(head + "\n" + "\n".join(tables))
     figure_lines = ["## Learning curves", ""]
     for caption, name in figures:
         figure_lines += [f"### {caption}", "", f"![{caption}]({name})", ""]
-    links = "Files: [table.md](table.md), [summary.csv](summary.csv), " + ", ".join(f"[{n}]({n})" for _, n in figures)
+    files = ["table.md", "summary.csv", "aggregate.json", "aggregate.csv"] + [name for _, name in figures]
+    links = "Files: " + ", ".join(f"[{name}]({name})" for name in files)
     (out / "results.md").write_text(head + "\n" + links + "\n\n" + "\n".join(tables) + "\n" + "\n".join(figure_lines))
     write_csv(rows, out / "summary.csv")
-    written += [out / "table.md", out / "results.md", out / "summary.csv"]
+    (out / "aggregate.json").write_text(json.dumps(summary, indent=1) + "\n")
+    write_aggregate_csv(summary, out / "aggregate.csv")
+    written += [out / name for name in ("table.md", "results.md", "summary.csv", "aggregate.json", "aggregate.csv")]
     return written
 
 
@@ -475,6 +891,15 @@ def parse_threshold(text: str) -> tuple[str, float]:
     if not sep:
         raise argparse.ArgumentTypeError(f"{text!r} is not ENV=VALUE")
     return env, float(value)
+
+
+def parse_reference(text: str) -> tuple[str, tuple[float, float]]:
+    """:return: ``(env, (low, high))`` from ``ENV=LOW:HIGH``"""
+    env, sep, value = text.partition("=")
+    low, colon, high = value.partition(":")
+    if not sep or not colon:
+        raise argparse.ArgumentTypeError(f"{text!r} is not ENV=LOW:HIGH")
+    return env, (float(low), float(high))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -492,6 +917,19 @@ def main(argv: list[str] | None = None) -> int:
         help="override or add reward thresholds (by env id or name without version, e.g. Hopper=1000)",
     )
     parser.add_argument(
+        "--reference",
+        nargs="+",
+        type=parse_reference,
+        default=[],
+        metavar="ENV=LOW:HIGH",
+        help="scores that normalise to 0 and 1 in the aggregate (by env id or name without version, e.g. "
+        "Swimmer=0:360); default: D4RL's random and expert scores for Hopper, HalfCheetah, Walker2d, else the lowest "
+        "and highest eval return of any run on the env",
+    )
+    parser.add_argument(
+        "--bootstrap-reps", type=int, default=BOOTSTRAP_REPS, help="bootstrap resamples of the aggregate's intervals"
+    )
+    parser.add_argument(
         "--relativise",
         nargs="+",
         type=Path,
@@ -506,7 +944,7 @@ def main(argv: list[str] | None = None) -> int:
             path.write_text(relativise_report(path.read_text()))
             print(path)
         return 0
-    for path in analyze(args.results, args.out, args.band, dict(args.threshold)):
+    for path in analyze(args.results, args.out, args.band, dict(args.threshold), dict(args.reference), args.bootstrap_reps):
         print(path)
     return 0
 

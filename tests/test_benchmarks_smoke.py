@@ -101,10 +101,19 @@ def test_result_files(results: Path) -> None:
 def test_analyze(results: Path, tmp_path: Path) -> None:
     out = tmp_path / "docs"
     run_script("analyze.py", "--results", str(results), "--out", str(out), "--threshold", f"{ENV_ID}=-100000")
-    for name in (f"curves_{ENV_ID}.png", f"ablation_{ENV_ID}.png", "table.md", "results.md", "summary.csv"):
+    for name in (
+        f"curves_{ENV_ID}.png",
+        f"ablation_{ENV_ID}.png",
+        "table.md",
+        "results.md",
+        "summary.csv",
+        "aggregate.json",
+        "aggregate.csv",
+    ):
         assert (out / name).stat().st_size > 0, name
     table = (out / "table.md").read_text()
     assert "| Env | Threshold | Method |" in table
+    assert "| Mean of eval curve (AUC / budget) |" in table and "## Aggregate over envs (rliable statistics)" in table
     assert "Seeds: 0" in table and "1,500 env steps" in table
     # Commands to rerun from the repository root (the results folder, outside it, stays absolute).
     assert "\npython benchmarks/run.py --algos qprop ppo trpo " in table and sys.executable not in table
@@ -119,6 +128,15 @@ def test_analyze(results: Path, tmp_path: Path) -> None:
         rows = {row["method"]: row for row in csv.DictReader(file)}
     assert set(rows) == {"qprop-none", "qprop-conservative", "ppo", "trpo"}
     assert float(rows["ppo"]["steps_to_threshold_mean"]) == 500
+    # Mean of the evaluation curve: evals at 500, 1000, 1500 of a 1500-step budget, the first held back to step 0.
+    returns = json.loads((results / "runs" / f"ppo_{ENV_ID}_s0" / "result.json").read_text())["eval"]["mean_returns"]
+    expected = (1.5 * returns[0] + returns[1] + 0.5 * returns[2]) / 3
+    assert float(rows["ppo"]["curve_mean_mean"]) == pytest.approx(expected)
+    aggregate = json.loads((out / "aggregate.json").read_text())
+    assert aggregate["envs"] == [ENV_ID] and list(aggregate["methods"]) == ["qprop-conservative", "qprop-none", "trpo", "ppo"]
+    assert {(r["method"], r["baseline"]) for r in aggregate["probability_of_improvement"]} == {
+        (method, baseline) for method in ("qprop-conservative", "qprop-none") for baseline in ("trpo", "ppo")
+    }
     assert float(rows["qprop-none"]["episodes_to_threshold_mean"]) == 2
     # With the default threshold (-200) nothing crosses in 1500 steps.
     run_script("analyze.py", "--results", str(results), "--out", str(out))
