@@ -173,11 +173,13 @@ def _fit_bandit_critic(reward_noise: float) -> QProp:
     return model.learn(2000)
 
 
-def test_auto_nu_on_the_bandit():
+@pytest.mark.parametrize("interpolate_log_std", [True, False])
+def test_auto_nu_on_the_bandit(interpolate_log_std):
     """
     A one-step bandit whose reward carries noise of std 10: the likelihood-ratio estimate is nearly pure noise,
     while the critic, fitted to the expected reward, is nearly exact; nu="auto" rises towards 1. With the critic
-    replaced by a random, steep one, nu falls to 0.
+    replaced by a random, steep one, nu falls to 0. Both with nu weighing all actor parameters and with nu weighing
+    the mean network only (``interpolate_log_std=False``).
     """
     model = _fit_bandit_critic(reward_noise=10.0)
     obs = th.ones(1, 2)
@@ -185,9 +187,10 @@ def test_auto_nu_on_the_bandit():
     action_gradient = th.autograd.grad(model.policy.qf(obs, mean).sum(), mean)[0]
     true_action_gradient = -2 * (mean.detach() - th.tensor([3.0, -2.0]))
     assert th.nn.functional.cosine_similarity(action_gradient, true_action_gradient).item() > 0.9
-    model.nu = "auto"
+    model.nu, model.interpolate_log_std = "auto", interpolate_log_std
     model.learn(10 * BATCH, reset_num_timesteps=False)
-    assert model._last_nu > 0.8
+    # on the mean network alone the batch is less noisy than on the log-std too (0.65 here against 1.0)
+    assert model._last_nu > (0.8 if interpolate_log_std else 0.5)
 
     model.qf_updates_ratio = 0.0  # no more critic training: the random critic stays
     model._nu_moments = RunningMean(0.9)
@@ -221,3 +224,17 @@ def test_nu_needs_replay_states():
     model = _bandit_model()
     with pytest.raises(ValueError, match="replay states"):
         model.estimate_policy_gradient(nu=0.5)
+
+
+def test_log_std_keeps_its_on_policy_gradient():
+    """interpolate_log_std=False: nu weighs the mean network only; the log-std gradient is the on-policy one."""
+    model = _bandit_model(nu=1.0, interpolate_log_std=False).learn(2 * BATCH)
+    g_one = model.estimate_policy_gradient()
+    g_on = model.estimate_policy_gradient(nu=0.0, new_batch=False)
+    model.interpolate_log_std = True
+    g_dpg = model.estimate_policy_gradient(nu=1.0, new_batch=False)
+    assert th.count_nonzero(g_on["log_std"]) > 0
+    assert th.allclose(g_one["log_std"], g_on["log_std"], rtol=1e-5, atol=1e-7)
+    for name, value in g_one.items():
+        if name != "log_std":
+            assert th.allclose(value, g_dpg[name], rtol=1e-5, atol=1e-7), name

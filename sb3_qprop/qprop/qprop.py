@@ -129,6 +129,11 @@ class QProp(OnPolicyAlgorithm):
         (closer to the current policy); ``None``: the whole buffer
     :param nu_horizon: For ``nu="auto"``: the number of iterations over which the bias of the off-policy term is
         assumed to add up while the noise of the on-policy term averages out (H above); larger trusts the critic less
+    :param interpolate_log_std: ``True`` (the estimator of Eq. 17 as written): nu also weighs the log-std's
+        gradient, which the off-policy term lacks, so nu = 1 leaves sigma unchanged. ``False``: nu weighs the mean
+        network's gradient only and the log-std keeps its on-policy gradient at full weight (the Fisher of a Gaussian
+        policy is block-diagonal in mu and log sigma, so the two blocks are separate estimation problems); with
+        ``"auto"``, nu is then chosen from the mean network's gradients alone
     :param fused_critic: Train the critic through ``FusedCriticTrainer`` (hand-written backward pass, flat Adam), which
         computes the same updates as the autograd path several times faster; it applies to the default ReLU critic
         with Adam, other critics use autograd. It relies on two private torch operations: where they are missing or
@@ -186,6 +191,7 @@ class QProp(OnPolicyAlgorithm):
         off_policy_batch_size: int = 4096,
         off_policy_window: int | None = None,
         nu_horizon: float = 10.0,
+        interpolate_log_std: bool = True,
         fused_critic: bool = True,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
@@ -229,6 +235,7 @@ class QProp(OnPolicyAlgorithm):
         self.off_policy_batch_size = off_policy_batch_size
         self.off_policy_window = off_policy_window
         self.nu_horizon = nu_horizon
+        self.interpolate_log_std = interpolate_log_std
         self.fused_critic = fused_critic
         self.replay_buffer_class = replay_buffer_class
         self.replay_buffer_kwargs = replay_buffer_kwargs or {}
@@ -630,6 +637,7 @@ class QProp(OnPolicyAlgorithm):
     ) -> tuple[th.Tensor, Distribution]:
         """
         L(theta) = (1 - nu) (mean[ratio * l] + c * mean[eta * Q_w(s, mu_theta(s))]) + nu * c * mean_replay[Q_w(s, mu_theta(s))]
+        (+ nu * mean[ratio_sigma * l] with ``interpolate_log_std=False``, ratio_sigma with mu held at its current value)
 
         Its gradient at theta_old is g(nu) of Eq. 17 (times c where l was standardised): the on-policy part is Eq. 9,
         the replay part the deterministic policy gradient on the replay states. With nu = 0 the replay part is not
@@ -644,6 +652,12 @@ class QProp(OnPolicyAlgorithm):
         if nu > 0:
             assert replay_observations is not None
             objective = (1 - nu) * objective + nu * self._off_policy_objective(replay_observations, analytic_scale)
+            if not self.interpolate_log_std:
+                # The off-policy term says nothing about sigma: give the log-std its on-policy gradient at full weight,
+                # by adding nu times the likelihood-ratio term with mu held fixed (same gradient for log_std, none for mu).
+                normal = distribution.distribution  # type: ignore[attr-defined]
+                log_prob = th.distributions.Normal(normal.mean.detach(), normal.stddev).log_prob(actions).sum(dim=-1)
+                objective = objective + nu * (th.exp(log_prob - old_log_prob) * signal).mean()
         return objective, distribution
 
     def _off_policy_objective(self, replay_observations: th.Tensor, analytic_scale: float) -> th.Tensor:
@@ -681,6 +695,10 @@ class QProp(OnPolicyAlgorithm):
         Also logs the off-policy term's share of the gradient, |nu g_off| / (|(1 - nu) g_on| + |nu g_off|).
         """
         n_segments = AUTO_NU_SEGMENTS if self.nu == "auto" else 1
+        # the coordinates that nu weighs: all of the actor's, or without the log-std (interpolate_log_std=False)
+        weighed = th.cat(
+            [th.full((param.numel(),), self.interpolate_log_std or param is not self.policy.log_std) for param in actor_params]
+        )
         on_policy, off_policy = [], []
         segments = th.arange(len(signal)).tensor_split(n_segments)
         for segment, replay_group in zip(segments, replay_observations.tensor_split(n_segments), strict=True):
@@ -692,8 +710,8 @@ class QProp(OnPolicyAlgorithm):
                 eta[segment],
                 analytic_scale,
             )
-            on_policy.append(_flat_gradient(objective, actor_params))
-            off_policy.append(_flat_gradient(self._off_policy_objective(replay_group, analytic_scale), actor_params))
+            on_policy.append(_flat_gradient(objective, actor_params)[weighed])
+            off_policy.append(_flat_gradient(self._off_policy_objective(replay_group, analytic_scale), actor_params)[weighed])
         if self.nu == "auto":
             g_on, g_off, moments = gradient_moments(th.stack(on_policy), th.stack(off_policy))
             moments = self._nu_moments.update(moments)
