@@ -329,7 +329,8 @@ def test_workers_share_one_storage(tmp_path):
     args = [*TINY, "-n", "256", "--eval-freq", "-1", "--hyperparams", "learning_starts:128", "-f", tmp_path / "best"]
     zoo("train", "--algo", "qprop", *args, "--storage", storage, "--study-name", "shared", "--trial-id", "1", cwd=tmp_path)
     config = read_yaml(tmp_path / "best" / "qprop" / f"{ENV}_1" / ENV / "config.yml")
-    assert {key: config[key] for key in trial.params} == trial.params
+    expected = convert_qprop_params(trial.params)  # the critic preset's settings, nu as a number or "auto"
+    assert {key: config[key] for key in expected} == expected
 
 
 def test_installed_package_holds_hyperparams(tmp_path):
