@@ -1,5 +1,7 @@
 import copy
 import inspect
+import multiprocessing
+import time
 import warnings
 from collections import deque
 from collections.abc import Callable
@@ -18,11 +20,12 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutBufferSamples, Schedule
-from stable_baselines3.common.utils import explained_variance, obs_as_tensor
+from stable_baselines3.common.utils import explained_variance, get_device, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_qprop.common.async_critic import START_METHODS, CriticProcess, StagedTransitions
 from sb3_qprop.common.control_variate import (
     ETA_MODES,
     control_variate_stats,
@@ -30,13 +33,9 @@ from sb3_qprop.common.control_variate import (
     learning_signal,
     taylor_advantage,
 )
-from sb3_qprop.common.critic import critic_update, ensemble_critic_update, polyak_lerp_
-from sb3_qprop.common.fast_critic import (
-    FusedCriticTrainer,
-    copy_flat_into,
-    fused_update_problem,
-    supports_fused_update,
-)
+from sb3_qprop.common.critic import critic_update  # noqa: F401 (imported from here before critic_training existed)
+from sb3_qprop.common.critic_training import CriticSettings, target_policy_noise, train_critic
+from sb3_qprop.common.fast_critic import copy_flat_into, fused_update_problem, supports_fused_update
 from sb3_qprop.common.interpolation import RunningMean, gradient_moments, interpolation_weight
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
@@ -133,6 +132,24 @@ class QProp(OnPolicyAlgorithm):
         computes the same updates as the autograd path several times faster; it applies to the default ReLU critic
         with Adam, other critics use autograd. It relies on two private torch operations: where they are missing or
         disagree with autograd (checked once per model), a warning says so and the critic trains with autograd.
+    :param async_critic: Train the critic in a process of its own while the next batch is collected (Section 3.4 of the
+        paper: Q_w "can be [fit] asynchronously from the data collection"), so that with two or more cores its training
+        leaves the critical path. This departs from Algorithm 1's order by one iteration: the policy step of iteration k
+        uses the critic trained on the replay buffer as it stood at the end of collection k - 1 (batch k joins the buffer
+        after that round), with mu(s') from the actor of that time (the policy that collected batch k, the same actor
+        the synchronous round of iteration k uses). A_bar, eta, the analytic term and the off-policy term of one policy
+        step all come from that one critic snapshot, so the control-variate identity holds as before. The round of the
+        last iteration of ``learn()`` ends before ``learn()`` returns, and the first policy step of a ``learn()`` call
+        uses the critic as it is. The critic process draws its minibatches (and target smoothing noise) from its own
+        generators, seeded at every round from the model's numpy generator: the same seed gives the same result. The
+        model must be on the CPU, and the replay buffer is kept in shared memory (/dev/shm). Outside ``learn()``
+        (a direct call of ``train()``) the critic trains in the main process. See docs/qprop.md.
+    :param async_critic_start_method: How the critic process is started (``multiprocessing``): ``"spawn"`` (default:
+        safe where the main process runs threads; it imports the main module again, so a script that trains at import
+        time must do so under ``if __name__ == "__main__":``), ``"forkserver"`` or ``"fork"`` (starts at once; the
+        critic process then runs torch with one thread, as PyTorch's DataLoader workers do, but fork is unsafe where
+        other threads of the main process hold locks). One process per ``learn()`` call, started at its first critic
+        round, stopped when ``learn()`` returns or raises.
     :param replay_buffer_class: Replay buffer class (``ReplayBuffer`` or a subclass). With SB3's
         ``NStepReplayBuffer`` the critic learns from n-step returns, bootstrapping with the samples' gamma^n; its
         ``gamma`` defaults to the model's and may not differ from it.
@@ -187,6 +204,8 @@ class QProp(OnPolicyAlgorithm):
         off_policy_window: int | None = None,
         nu_horizon: float = 10.0,
         fused_critic: bool = True,
+        async_critic: bool = False,
+        async_critic_start_method: str = "spawn",
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         rollout_buffer_class: type[RolloutBuffer] | None = None,
@@ -230,9 +249,16 @@ class QProp(OnPolicyAlgorithm):
         self.off_policy_window = off_policy_window
         self.nu_horizon = nu_horizon
         self.fused_critic = fused_critic
+        self.async_critic = async_critic
+        self.async_critic_start_method = async_critic_start_method
         self.replay_buffer_class = replay_buffer_class
         self.replay_buffer_kwargs = replay_buffer_kwargs or {}
         self._check_hyperparameters()
+        if async_critic and get_device(device).type != "cpu":
+            raise ValueError(
+                f"async_critic needs device='cpu' (the critic process shares CPU tensors), got device={device!r} "
+                f"({get_device(device)})"
+            )
         self._check_policy_class(policy)
         env = maybe_make_env(env, verbose)
         if env is not None:
@@ -268,6 +294,11 @@ class QProp(OnPolicyAlgorithm):
         self.replay_buffer = None
         self._n_qf_updates = 0
         self._fused_critic_works: bool | None = None  # checked at the first critic round (see _use_fused_critic)
+        # async_critic: the critic process (while learn() runs), the transitions held back from the replay buffer
+        # while a round reads it (not None exactly while learn() runs), and the timings of the rounds
+        self._critic_process: CriticProcess | None = None
+        self._staged_transitions: StagedTransitions | None = None
+        self._async_critic_stats = _new_async_critic_stats()
 
         if self.env is not None and normalize_advantage and self.n_steps * self.env.num_envs < 2:
             raise ValueError(
@@ -332,6 +363,17 @@ class QProp(OnPolicyAlgorithm):
             raise ValueError(
                 f"replay_buffer_kwargs has gamma={self.replay_buffer_kwargs['gamma']}, but gamma={self.gamma}: the "
                 "critic's n-step targets would use another discount than the advantages (leave it out to use gamma)"
+            )
+        if not isinstance(self.async_critic, bool):
+            raise ValueError(f"async_critic must be True or False, got {self.async_critic!r}")
+        if self.async_critic_start_method not in START_METHODS:
+            raise ValueError(
+                f"Unknown async_critic_start_method {self.async_critic_start_method!r}, expected one of {START_METHODS}"
+            )
+        if self.async_critic and self.async_critic_start_method not in multiprocessing.get_all_start_methods():
+            raise ValueError(
+                f"async_critic_start_method={self.async_critic_start_method!r} is not available on this platform "
+                f"(available: {multiprocessing.get_all_start_methods()})"
             )
         if self.learning_starts > self.buffer_size:
             raise ValueError(
@@ -430,6 +472,8 @@ class QProp(OnPolicyAlgorithm):
 
             callback.update_locals(locals())
             if not callback.on_step():
+                if self._staged_transitions is not None:
+                    self._finish_critic_round(log=False)  # learn() stops here: its last round ends before it returns
                 return False
 
             self._update_info_buffer(infos, dones)
@@ -458,10 +502,12 @@ class QProp(OnPolicyAlgorithm):
             )
             if store_transitions:
                 assert self.replay_buffer is not None
+                # async_critic: held back while the critic process reads the replay buffer, added by train()
+                replay_buffer = self.replay_buffer if self._staged_transitions is None else self._staged_transitions
                 # Stores original obs/reward (VecNormalize), terminal observations and timeouts; updates _last_obs.
                 OffPolicyAlgorithm._store_transition(
                     self,  # type: ignore[arg-type]
-                    self.replay_buffer,
+                    replay_buffer,  # type: ignore[arg-type]
                     actions,
                     new_obs,  # type: ignore[arg-type]
                     raw_rewards,
@@ -486,14 +532,9 @@ class QProp(OnPolicyAlgorithm):
 
     def _train_critic(self, gradient_steps: int) -> tuple[float, float]:
         """
-        DDPG-style critic training (Eq. 13): y = r + discount (1 - done) Q_target(s', mu_theta(s')), MSE, Adam,
-        Polyak update of the target after every step. The discount is gamma, or the samples' ``discounts``
-        (gamma^n) where the replay buffer gives them, as SB3's ``NStepReplayBuffer`` does (as in TD3).
-
-        The policy does not change during critic training, so all minibatches of a chunk are drawn in one
-        ``ReplayBuffer.sample`` call (i.i.d. with replacement, as separate calls would be) and the target
-        actions mu_theta(s') are computed for the whole chunk up front. With ``fused_critic`` (and a ReLU critic with
-        plain Adam) the steps run through :class:`FusedCriticTrainer`, which computes the same updates faster.
+        A round of critic training (Eq. 13) in this process: :func:`~sb3_qprop.common.critic_training.train_critic` on
+        the replay buffer (minibatches from numpy's global generator), through :class:`FusedCriticTrainer` where
+        ``_use_fused_critic()``.
 
         If the loss or the parameters are not finite at the end of the round, it raises a ValueError and leaves
         the critic, its target and its optimizer as they were before the round.
@@ -501,72 +542,92 @@ class QProp(OnPolicyAlgorithm):
         :return: mean critic loss over the steps, and mean Q_w(s, a) over the last chunk after training
         """
         assert self.replay_buffer is not None
-        qf, qf_target = self.policy.qf, self.policy.qf_target
-        qfs, qf_targets = self.policy.q_networks(), self.policy.q_target_networks()
-        trainer, state_before = None, None
-        if self._use_fused_critic():
-            trainer = FusedCriticTrainer(qfs, qf_targets, self.qf_optimizer, self.tau)  # works on copies until write_back
-        else:  # autograd changes the modules in place: keep what undoes a diverged round
-            state_before = copy.deepcopy(
-                ([q.state_dict() for q in qfs], [q.state_dict() for q in qf_targets], self.qf_optimizer.state_dict())
-            )
-        qf_params = [param for network in qfs for param in network.parameters()]
-        qf_target_params = [param for network in qf_targets for param in network.parameters()]
-        losses, td_errors = [], []
-        # Bound the memory of one chunk to about 64k transitions.
-        chunk_steps = max(1, 65_536 // self.qf_batch_size)
-        remaining = gradient_steps
-        while remaining > 0:
-            steps = min(remaining, chunk_steps)
-            remaining -= steps
-            data = self.replay_buffer.sample(steps * self.qf_batch_size, env=self._vec_normalize_env)
-            observations, next_observations = data.observations.float(), data.next_observations.float()
-            actions, rewards, dones = data.actions.float(), data.rewards.float(), data.dones.float()
-            discounts = getattr(data, "discounts", None)  # gamma^n per sample from an n-step buffer (SB3 >= 2.6)
-            with th.no_grad():
-                # in pieces of 1024 states, whose activations stay in cache (faster than one pass over the chunk)
-                next_mean_actions = th.cat([self.policy.mean_actions(piece) for piece in next_observations.split(1024)])
-                if self.target_policy_noise > 0:
-                    next_mean_actions += self._target_policy_noise(next_mean_actions)
-                not_done_discounts = (self.gamma if discounts is None else discounts.float()) * (1.0 - dones)
-            if trainer is not None:  # the fused trainer takes the critic's input features, as QNetwork.forward makes them
-                critic_observations, critic_next_observations = qf.preprocess(observations), qf.preprocess(next_observations)
-            else:
-                critic_observations, critic_next_observations = observations, next_observations
-            columns = (critic_observations, actions, rewards, critic_next_observations, next_mean_actions, not_done_discounts)
-            # the minibatches as views, made by one unbind per column
-            for minibatch in zip(*(column.view(steps, self.qf_batch_size, -1).unbind(0) for column in columns), strict=True):
-                if trainer is not None:
-                    td_errors.append(trainer(*minibatch))
-                elif len(qfs) > 1:
-                    losses.append(ensemble_critic_update(qfs, qf_targets, self.qf_optimizer, *minibatch))
-                    polyak_lerp_(qf_target_params, qf_params, self.tau)
-                else:
-                    losses.append(critic_update(qf, qf_target, self.qf_optimizer, *minibatch))
-                    polyak_lerp_(qf_target_params, qf_params, self.tau)
-        # the MSE of every step, averaged (equal minibatch sizes)
-        mean_loss = (th.cat(td_errors).square().mean() if td_errors else th.stack(losses).mean()).item()
-        if trainer is not None:
-            parameters_finite = trainer.is_finite()
-        else:
-            parameters_finite = bool(th.isfinite(th.nn.utils.parameters_to_vector(qf_params + qf_target_params)).all())
-        if not (np.isfinite(mean_loss) and parameters_finite):
-            if state_before is not None:
-                for network, state in zip([*qfs, *qf_targets], [*state_before[0], *state_before[1]], strict=True):
-                    network.load_state_dict(state)
-                self.qf_optimizer.load_state_dict(state_before[2])
-                self.qf_optimizer.zero_grad(set_to_none=True)
-            raise ValueError(
-                f"QProp: the critic loss is not finite (NaN or inf) at timestep {self.num_timesteps}: Q_w diverged. "
-                "The critic, its target and its optimizer were left as they were before this round of critic training. "
-                "Lower qf_learning_rate, or normalise the rewards (VecNormalize)."
-            )
-        if trainer is not None:
-            trainer.write_back()
+        result = train_critic(
+            self.policy,
+            self.qf_optimizer,
+            self.replay_buffer,
+            self._vec_normalize_env,
+            self._critic_settings(),
+            gradient_steps,
+            self._use_fused_critic(),
+            self.num_timesteps,
+        )
         self._n_qf_updates += gradient_steps
-        with th.no_grad():
-            q_mean = qf(observations[:1024], actions[:1024]).mean().item()
-        return mean_loss, q_mean
+        return result
+
+    def _critic_settings(self) -> CriticSettings:
+        return CriticSettings(
+            batch_size=self.qf_batch_size,
+            gamma=self.gamma,
+            tau=self.tau,
+            target_policy_noise=self.target_policy_noise,
+            target_noise_clip=self.target_noise_clip,
+            action_low=np.asarray(self.action_space.low),  # type: ignore[union-attr]
+            action_high=np.asarray(self.action_space.high),  # type: ignore[union-attr]
+        )
+
+    # ------------------------------------------------------------------ async_critic: the critic in its own process
+
+    def _start_critic_round(self, gradient_steps: int) -> None:
+        """
+        Start a round of critic training in the critic process (started first if need be) on the replay buffer as it is
+        now and with the actor as it is now; it runs until :meth:`_finish_critic_round`.
+        """
+        assert self.replay_buffer is not None
+        if self._critic_process is None:
+            self._critic_process = CriticProcess(
+                self.policy,
+                self.qf_optimizer,
+                self.replay_buffer,
+                self._critic_settings(),
+                self._use_fused_critic(),
+                self.async_critic_start_method,
+            )
+        # the round's seed from the model's seeded generator, so that the same seed gives the same rounds
+        seed = int(np.random.randint(2**31 - 1))
+        self._critic_process.start_round(
+            self.policy,
+            self.qf_optimizer,
+            seed,
+            gradient_steps,
+            self.replay_buffer,
+            self._vec_normalize_env,
+            self.num_timesteps,
+        )
+
+    def _finish_critic_round(self, log: bool) -> None:
+        """
+        Wait for the running critic round (if any) and copy its critic, target and Adam state into the model. An error
+        of the round (a diverged critic, an exception) is raised here, with the critic process's traceback as its
+        cause; the model's critic is then left as it was before the round.
+
+        :param log: record the round's loss and timings
+        """
+        process = self._critic_process
+        if process is None or not process.busy:
+            return
+        start = time.perf_counter()
+        result = process.wait()
+        wait_time = time.perf_counter() - start
+        process.adopt(self.policy, self.qf_optimizer)
+        self._n_qf_updates += result.steps
+        stats = self._async_critic_stats
+        stats["rounds"] += 1
+        stats["wait_seconds"] += wait_time
+        stats["round_seconds"] += result.seconds
+        if process.startup_seconds is not None:
+            stats["startup_seconds"] = process.startup_seconds
+        if log:
+            self.logger.record("train/qf_loss", result.loss)
+            self.logger.record("train/q_mean", result.q_mean)
+            self.logger.record("train/critic_wait_time", wait_time)
+            self.logger.record("train/critic_round_time", result.seconds)
+
+    def _close_critic_process(self) -> None:
+        """Stop the critic process, if there is one (terminating a round that is still running), and wait until it is gone."""
+        process, self._critic_process = self._critic_process, None
+        if process is not None:
+            process.close()
 
     def _use_fused_critic(self) -> bool:
         """
@@ -589,9 +650,7 @@ class QProp(OnPolicyAlgorithm):
 
     def _target_policy_noise(self, actions: th.Tensor) -> th.Tensor:
         """TD3's target policy smoothing: clip(N(0, sigma), -c, c), in units of the action space's half-range."""
-        low, high = (th.as_tensor(bound, dtype=actions.dtype) for bound in (self.action_space.low, self.action_space.high))
-        noise = (th.randn_like(actions) * self.target_policy_noise).clamp(-self.target_noise_clip, self.target_noise_clip)
-        return noise * (high - low) / 2
+        return target_policy_noise(actions, self._critic_settings())
 
     # ------------------------------------------------------------------ policy step (Eq. 9)
 
@@ -808,6 +867,10 @@ class QProp(OnPolicyAlgorithm):
         dropout or batch norm in the actor, mu(s') of the TD target, A_bar and the surrogate are then deterministic
         functions of the parameters, the ratio is 1 at theta_old and the KL bound holds for the policy that acts.
         The value fit runs in train mode; it also updates the running statistics of a shared features extractor.
+
+        With ``async_critic`` (inside ``learn()``), step 1 adopts the critic round that ran in the critic process while
+        this batch was collected, then adds the batch to the replay buffer; the next round starts right after the
+        policy step, on the buffer with this batch and with the updated actor.
         """
         self.policy.set_training_mode(False)
         self._update_learning_rate(self.policy.optimizer)
@@ -815,7 +878,12 @@ class QProp(OnPolicyAlgorithm):
 
         # 1. Critic first, so that A_bar and the analytic term come from the same Q_w (README, "What differs...", item 1).
         qf_steps = round(self.qf_updates_ratio * self.n_steps * self.n_envs)
-        if qf_steps > 0 and self.replay_buffer.size() * self.n_envs >= max(self.learning_starts, self.qf_batch_size):
+        staged = self._staged_transitions  # async_critic inside learn(): the critic trains in its own process
+        if staged is not None:
+            self._finish_critic_round(log=True)  # the round on the buffer up to the previous batch
+            staged.flush(self.replay_buffer)
+        critic_due = qf_steps > 0 and self.replay_buffer.size() * self.n_envs >= max(self.learning_starts, self.qf_batch_size)
+        if critic_due and staged is None:
             qf_loss, q_mean = self._train_critic(qf_steps)
             self.logger.record("train/qf_loss", qf_loss)
             self.logger.record("train/q_mean", q_mean)
@@ -855,6 +923,9 @@ class QProp(OnPolicyAlgorithm):
                 new_replay_distribution = self.policy.get_distribution(replay_observations)
                 kl_replay = kl_divergence(new_replay_distribution, old_replay_distribution).mean().item()
             self.logger.record("train/kl_divergence_replay", kl_replay)
+        if critic_due and staged is not None:
+            # the next round (buffer with this batch, actor after this step) runs while the next batch is collected
+            self._start_critic_round(qf_steps)
 
         # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO), in train mode.
         self.policy.set_training_mode(True)
@@ -866,6 +937,8 @@ class QProp(OnPolicyAlgorithm):
                 value_loss.backward()
                 self.policy.optimizer.step()
                 value_losses.append(value_loss.item())
+        if staged is not None and self.num_timesteps >= self._total_timesteps:
+            self._finish_critic_round(log=False)  # the last iteration of learn(): its round ends before learn() returns
 
         self._n_updates += 1
         stats = control_variate_stats(advantages, taylor_adv, eta)
@@ -974,6 +1047,8 @@ class QProp(OnPolicyAlgorithm):
     def _excluded_save_params(self) -> list[str]:
         # whether the fused critic works is a property of the torch that runs the model, not of the model
         excluded = ["qf_optimizer", "actor_optimizer", "_fused_critic_works", "_estimate_replay_observations"]
+        # async_critic's process, held-back transitions and timings belong to a learn() call, not to the model
+        excluded += ["_critic_process", "_staged_transitions", "_async_critic_stats"]
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -988,7 +1063,13 @@ class QProp(OnPolicyAlgorithm):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfQProp:
-        return super().learn(
+        """
+        SB3's ``learn()``. With ``async_critic`` the critic process is started at the first critic round and stopped
+        (terminated if a round is still running) when ``learn()`` returns or raises, KeyboardInterrupt included;
+        transitions still held back from the replay buffer are added to it then.
+        """
+        learn = partial(
+            super().learn,
             total_timesteps=total_timesteps,
             callback=callback,
             log_interval=log_interval,
@@ -996,6 +1077,27 @@ class QProp(OnPolicyAlgorithm):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+        if not self.async_critic:
+            return learn()
+        if getattr(multiprocessing.current_process(), "_inheriting", False):
+            raise RuntimeError(
+                "QProp(async_critic=True).learn() was called while a child process imported the main module (start "
+                f"method {self.async_critic_start_method!r}): train under `if __name__ == '__main__':`, or pass "
+                "async_critic_start_method='fork'."
+            )
+        self._staged_transitions = StagedTransitions()
+        try:
+            return learn()
+        finally:
+            staged, self._staged_transitions = self._staged_transitions, None
+            self._close_critic_process()
+            if self.replay_buffer is not None:
+                staged.flush(self.replay_buffer)  # a batch cut short (a callback stopped learn(), an error)
+
+
+def _new_async_critic_stats() -> dict[str, Any]:
+    """:return: the timings of async_critic's rounds: rounds, seconds waited for them, their seconds, process start-up"""
+    return {"rounds": 0, "wait_seconds": 0.0, "round_seconds": 0.0, "startup_seconds": None}
 
 
 def _flat_gradient(output: th.Tensor, params: list[nn.Parameter]) -> th.Tensor:
