@@ -6,15 +6,25 @@ Speed benchmark, all measured in one run on one machine, reported as ratios (tim
    critic at the policy mean, MSE, ``torch.optim.Adam`` step, ``polyak_update``, one update per call. Same network
    (QProp's default [100, 100] ReLU critic), same minibatch size, same replay buffer.
 2. Environment steps per second of QProp, sb3-contrib TRPO and SB3 PPO with the same ``n_steps`` and ``n_envs``.
+3. With ``--async-critic``: ``QProp(async_critic=True)`` next to QProp and TRPO, for each vec-env configuration of
+   ``--async-configs`` (DummyVecEnv or SubprocVecEnv, and the number of envs; every algorithm of a configuration gets
+   the same), with the critic's share of QProp's wall-clock (synchronous: time in ``_train_critic``; asynchronous: time
+   the policy step waited for the critic process, and the critic process's own time), the critic process's start-up
+   per start method, and the per-round spread. Each round is one ``learn()`` call of ``--env-steps`` steps, so the
+   asynchronous side pays its per-call costs in every round: the start of the critic process (overlapped with the
+   first batch) and the last round of the call (which ends before ``learn()`` returns); both are reported.
 
-The measurements are interleaved (A B A B ...) and the median of the per-round ratios is reported.
+The measurements are interleaved (A B A B ...) and the median of the per-round ratios is reported. The load average
+at the start and the end is recorded: ratios measured on a loaded machine are not comparable with idle ones.
 
     python benchmarks/speed.py                       # Hopper-v5, writes docs/benchmarks/speed.md and speed.json
     python benchmarks/speed.py --rounds 1 --critic-updates 200 --env-steps 2000 --output /tmp/speed   # smoke run
+    python benchmarks/speed.py --async-critic --only-async --env-steps 20000 --rounds 5   # issue 9, idle machine
 """
 
 import argparse
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -24,10 +34,13 @@ import torch as th
 from machine import machine_info
 from sb3_contrib import TRPO
 from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from torch.nn import functional as F
 
 from sb3_qprop import QProp
+from sb3_qprop.common.async_critic import START_METHODS, CriticProcess
 
 
 def sb3_style_critic_update(model: QProp, qf_optimizer: th.optim.Optimizer) -> None:
@@ -144,10 +157,148 @@ def bench_env_steps(env_id: str, steps: int, rounds: int, n_steps: int, qf_updat
     }
 
 
+VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
+ASYNC_ALGOS = ("trpo", "qprop", "qprop_async")
+
+
+def parse_config(config: str) -> tuple[str, int]:
+    """:return: (vec env, n_envs) of a configuration written ``dummy:1`` or ``subproc:2``"""
+    vec_env, _, n_envs = config.partition(":")
+    if vec_env not in VEC_ENVS or not n_envs.isdigit() or int(n_envs) < 1:
+        raise argparse.ArgumentTypeError(f"expected VEC_ENV:N_ENVS with VEC_ENV in {sorted(VEC_ENVS)}, got {config!r}")
+    return vec_env, int(n_envs)
+
+
+def make_async_algo(name: str, env_id: str, vec_env: str, n_envs: int, n_steps: int, args: argparse.Namespace):
+    """TRPO, QProp or QProp(async_critic=True) on ``n_envs`` envs in a ``vec_env``, ``n_steps`` per env."""
+    env = make_vec_env(env_id, n_envs=n_envs, seed=0, vec_env_cls=VEC_ENVS[vec_env])
+    if name == "trpo":
+        return TRPO("MlpPolicy", env, n_steps=n_steps, batch_size=n_steps * n_envs // 8, seed=0)
+    return QProp(
+        "MlpPolicy",
+        env,
+        n_steps=n_steps,
+        learning_starts=n_steps * n_envs,
+        qf_updates_ratio=args.qf_updates_ratio,
+        qf_batch_size=args.qf_batch_size,
+        async_critic=name == "qprop_async",
+        async_critic_start_method=args.start_method,
+        seed=0,
+    )
+
+
+def bench_startup(env_id: str, methods: list[str]) -> dict[str, float]:
+    """:return: seconds from the start of a critic process until it is ready for its first round, per start method"""
+    model = QProp("MlpPolicy", env_id, n_steps=256, learning_starts=256, qf_updates_ratio=0.0, seed=0)
+    model.learn(256)  # a replay buffer to share
+    seconds = {}
+    for method in methods:
+        process = CriticProcess(
+            model.policy, model.qf_optimizer, model.replay_buffer, model._critic_settings(), model._use_fused_critic(), method
+        )
+        try:
+            process.start_round(model.policy, model.qf_optimizer, 0, 1, model.replay_buffer, None, model.num_timesteps)
+            process.wait()
+            assert process.startup_seconds is not None
+            seconds[method] = process.startup_seconds
+        finally:
+            process.close()
+    return seconds
+
+
+def bench_async(env_id: str, args: argparse.Namespace) -> dict:
+    """QProp with and without async_critic next to TRPO, interleaved, for each vec-env configuration."""
+    results = []
+    for vec_env, n_envs in args.async_configs:
+        models = {name: make_async_algo(name, env_id, vec_env, n_envs, args.n_steps, args) for name in ASYNC_ALGOS}
+        for model in models.values():  # warm up (and fill QProp's replay buffer past learning_starts)
+            model.learn(args.n_steps * n_envs, reset_num_timesteps=False)
+        critic_seconds = [0.0]
+        time_critic_training(models["qprop"], critic_seconds)
+        rates: dict[str, list[float]] = {name: [] for name in ASYNC_ALGOS}
+        shares: dict[str, list[float]] = {"qprop_critic": [], "qprop_async_wait": [], "qprop_async_background": []}
+        async_stats = []
+        for _ in range(args.rounds):
+            for name, model in models.items():
+                critic_seconds[0] = 0.0
+                if name == "qprop_async":
+                    model._async_critic_stats.update(rounds=0, wait_seconds=0.0, round_seconds=0.0, startup_seconds=None)
+                start = time.perf_counter()
+                model.learn(args.env_steps, reset_num_timesteps=False)
+                elapsed = time.perf_counter() - start
+                rates[name].append(args.env_steps / elapsed)
+                if name == "qprop":
+                    shares["qprop_critic"].append(critic_seconds[0] / elapsed)
+                elif name == "qprop_async":
+                    stats = dict(model._async_critic_stats)
+                    async_stats.append(stats)
+                    shares["qprop_async_wait"].append(stats["wait_seconds"] / elapsed)
+                    shares["qprop_async_background"].append(stats["round_seconds"] / elapsed)
+        for model in models.values():
+            model.get_env().close()
+        ratios = {name: [r / t for r, t in zip(rates[name], rates["trpo"], strict=True)] for name in ("qprop", "qprop_async")}
+        results.append(
+            {
+                "vec_env": vec_env,
+                "n_envs": n_envs,
+                "steps_per_s": {name: statistics.median(values) for name, values in rates.items()},
+                "ratio_over_trpo": {name: statistics.median(values) for name, values in ratios.items()},
+                "ratio_over_trpo_per_round": ratios,
+                "critic_share": {name: statistics.median(values) for name, values in shares.items()},
+                "critic_share_per_round": shares,
+                "async_critic_stats": async_stats,
+                "rates": rates,
+            }
+        )
+    return {
+        "env": env_id,
+        "n_steps": args.n_steps,
+        "steps_per_round": args.env_steps,
+        "qf_updates_ratio": args.qf_updates_ratio,
+        "qf_batch_size": args.qf_batch_size,
+        "start_method": args.start_method,
+        "startup_seconds": bench_startup(env_id, args.startup_methods),
+        "configs": results,
+    }
+
+
+def async_markdown(section: dict) -> list[str]:
+    lines = [
+        f"## The critic in its own process (`async_critic`, {section['env']}, n_steps={section['n_steps']} per env)",
+        "",
+        f"QProp with {section['qf_updates_ratio']} critic update per env step, minibatch {section['qf_batch_size']}; "
+        f"critic process started with {section['start_method']!r}; {section['steps_per_round']} env steps per round "
+        "(one `learn()` call each).",
+        "",
+        "| vec env | algorithm | env steps/s | ratio to TRPO | per-round ratios | critic share of wall-clock |",
+        "|---|---|---|---|---|---|",
+    ]
+    for config in section["configs"]:
+        label = f"{config['vec_env']} x {config['n_envs']}"
+        share, rates, ratios = config["critic_share"], config["steps_per_s"], config["ratio_over_trpo_per_round"]
+        lines.append(f"| {label} | sb3-contrib TRPO | {rates['trpo']:.0f} | 1.00 | | |")
+        lines.append(
+            f"| {label} | QProp | {rates['qprop']:.0f} | {config['ratio_over_trpo']['qprop']:.2f} "
+            f"| {_spread(ratios['qprop'])} | {100 * share['qprop_critic']:.0f}% (`_train_critic`) |"
+        )
+        lines.append(
+            f"| {label} | QProp, `async_critic=True` | {rates['qprop_async']:.0f} "
+            f"| {config['ratio_over_trpo']['qprop_async']:.2f} | {_spread(ratios['qprop_async'])} "
+            f"| {100 * share['qprop_async_wait']:.0f}% waiting ({100 * share['qprop_async_background']:.0f}% in the "
+            "critic process) |"
+        )
+    startup = ", ".join(f"{method} {seconds:.2f} s" for method, seconds in section["startup_seconds"].items())
+    lines += ["", f"Start-up of the critic process until it is ready for a round: {startup}.", ""]
+    return lines
+
+
+def _spread(values: list[float]) -> str:
+    return f"{min(values):.2f} to {max(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
+
+
 def to_markdown(result: dict, command: str) -> str:
-    critic, env = result["critic"], result["env_steps"]
-    rate, ratio = critic["updates_per_s"], critic["ratio_over_sb3_style"]
     info = result["machine"]
+    start_load, end_load = result["load_average"]["start"], result["load_average"]["end"]
     lines = [
         "# Speed benchmark",
         "",
@@ -155,8 +306,21 @@ def to_markdown(result: dict, command: str) -> str:
         "",
         f"Machine: {info['cpu']}, {info['platform']}, torch {info['torch']} ({info['torch_threads']} thread), "
         f"SB3 {info['stable_baselines3']}, sb3-contrib {info['sb3_contrib']}, gymnasium {info['gymnasium']}, "
-        f"mujoco {info['mujoco']}. Medians over {result['rounds']} interleaved rounds.",
+        f"mujoco {info['mujoco']}, {os.cpu_count()} CPUs. Medians over {result['rounds']} interleaved rounds. Load average "
+        f"(1 min) {start_load[0]:.1f} at the start, {end_load[0]:.1f} at the end.",
         "",
+    ]
+    if "critic" in result:
+        lines += sync_markdown(result)
+    if "async" in result:
+        lines += async_markdown(result["async"])
+    return "\n".join(lines)
+
+
+def sync_markdown(result: dict) -> list[str]:
+    critic, env = result["critic"], result["env_steps"]
+    rate, ratio = critic["updates_per_s"], critic["ratio_over_sb3_style"]
+    lines = [
         f"## Critic updates per second ({critic['qf_net_arch']} ReLU critic, minibatch {critic['batch_size']})",
         "",
         "| critic update | updates/s | ratio |",
@@ -181,7 +345,7 @@ def to_markdown(result: dict, command: str) -> str:
         f"Critic training (`_train_critic`) took {100 * env['qprop_critic_share']:.0f}% of QProp's wall-clock time.",
         "",
     ]
-    return "\n".join(lines)
+    return lines
 
 
 def main() -> None:
@@ -193,19 +357,44 @@ def main() -> None:
     parser.add_argument("--env-steps", type=int, default=10_000, help="env steps per round and algorithm")
     parser.add_argument("--n-steps", type=int, default=1000)
     parser.add_argument("--qf-updates-ratio", type=float, default=1.0)
+    parser.add_argument("--async-critic", action="store_true", help="also measure QProp(async_critic=True)")
+    parser.add_argument("--only-async", action="store_true", help="with --async-critic: skip measurements 1 and 2")
+    parser.add_argument(
+        "--async-configs",
+        type=parse_config,
+        nargs="+",
+        default=[("dummy", 1), ("dummy", 2), ("subproc", 2)],
+        help="vec-env configurations of the async measurement, VEC_ENV:N_ENVS (dummy or subproc)",
+    )
+    parser.add_argument("--start-method", choices=START_METHODS, default="spawn", help="async_critic_start_method")
+    parser.add_argument(
+        "--startup-methods", choices=START_METHODS, nargs="+", default=list(START_METHODS), help="start-up measured for"
+    )
     parser.add_argument("--output", type=Path, default=Path("docs/benchmarks"))
     args = parser.parse_args()
+    if args.only_async and not args.async_critic:
+        parser.error("--only-async needs --async-critic")
     th.set_num_threads(1)
     np.random.seed(0)
 
-    result = {
-        "rounds": args.rounds,
-        "critic": bench_critic(args.env, args.critic_updates, args.rounds, args.qf_batch_size),
-        "env_steps": bench_env_steps(args.env, args.env_steps, args.rounds, args.n_steps, args.qf_updates_ratio),
-        "machine": machine_info(),
-    }
+    result: dict = {"rounds": args.rounds, "load_average": {"start": list(os.getloadavg())}}
+    if not args.only_async:
+        result["critic"] = bench_critic(args.env, args.critic_updates, args.rounds, args.qf_batch_size)
+        result["env_steps"] = bench_env_steps(args.env, args.env_steps, args.rounds, args.n_steps, args.qf_updates_ratio)
+    if args.async_critic:
+        result["async"] = bench_async(args.env, args)
+    result["load_average"]["end"] = list(os.getloadavg())
+    result["machine"] = machine_info()
+
+    def option(name: str, value: object) -> str:
+        if isinstance(value, bool):
+            return f"--{name}" if value else ""
+        if isinstance(value, list):
+            value = " ".join(":".join(map(str, item)) if isinstance(item, tuple) else str(item) for item in value)
+        return f"--{name} {value}"
+
     command = "python benchmarks/speed.py " + " ".join(
-        f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "output"
+        filter(None, (option(k.replace("_", "-"), v) for k, v in vars(args).items() if k != "output"))
     )
     args.output.mkdir(parents=True, exist_ok=True)
     (args.output / "speed.json").write_text(json.dumps(result, indent=2))

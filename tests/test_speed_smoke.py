@@ -39,3 +39,29 @@ def test_speed_benchmark(tmp_path: Path) -> None:
     assert "--env Pendulum-v1" in markdown
     assert "| QProp (default): chunked sampling, FusedCriticTrainer |" in markdown
     assert "of QProp's wall-clock time" in markdown
+
+
+def test_speed_benchmark_async_critic(tmp_path: Path) -> None:
+    """The async_critic measurement alone (--only-async), with fork to keep it short."""
+    args = ["--env", "Pendulum-v1", "--rounds", "2", "--env-steps", "400", "--n-steps", "200"]
+    async_args = ["--async-critic", "--only-async", "--async-configs", "dummy:1", "--start-method", "fork"]
+    run_script("speed.py", *args, *async_args, "--startup-methods", "fork", "--output", str(tmp_path))
+    result = json.loads((tmp_path / "speed.json").read_text())
+    assert "critic" not in result and "env_steps" not in result
+    section = result["async"]
+    assert section["start_method"] == "fork" and set(section["startup_seconds"]) == {"fork"}
+    assert section["startup_seconds"]["fork"] > 0
+    (config,) = section["configs"]
+    assert (config["vec_env"], config["n_envs"]) == ("dummy", 1)
+    assert set(config["rates"]) == {"trpo", "qprop", "qprop_async"}
+    assert all(len(rates) == 2 and min(rates) > 0 for rates in config["rates"].values())
+    per_round = sorted(config["ratio_over_trpo_per_round"]["qprop_async"])
+    assert math.isclose(config["ratio_over_trpo"]["qprop_async"], (per_round[0] + per_round[1]) / 2)
+    for name in ("qprop_critic", "qprop_async_wait", "qprop_async_background"):
+        assert all(0 < share < 1 for share in config["critic_share_per_round"][name]), name
+    assert [stats["rounds"] for stats in config["async_critic_stats"]] == [2, 2]  # 400 steps: two rounds of 200
+    assert len(result["load_average"]["start"]) == 3
+
+    markdown = (tmp_path / "speed.md").read_text()
+    assert "| dummy x 1 | QProp, `async_critic=True` |" in markdown
+    assert "Start-up of the critic process" in markdown and "Load average" in markdown
