@@ -12,6 +12,10 @@ import copy
 import gc
 import multiprocessing
 import os
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,7 +26,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_qprop import QProp, QPropPolicy
-from sb3_qprop.common.async_critic import CriticProcess
+from sb3_qprop.common.async_critic import CriticProcess, _process_exists
 from sb3_qprop.qprop import qprop as qprop_module
 
 # fork starts the critic process in milliseconds; spawn (the default) is tested once, end to end
@@ -290,6 +294,54 @@ def test_process_stopped_on_garbage_collection():
     del model
     gc.collect()
     assert not process.is_alive() and process.exitcode is not None
+
+
+@pytest.mark.parametrize("start_method", ["fork", "forkserver"])
+def test_process_waits_between_rounds(start_method):
+    """The critic process outlives a pause between rounds longer than its check for a vanished main process."""
+    model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **{**SMALL, "async_critic": False}).learn(64)
+    settings = model._critic_settings()
+    process = CriticProcess(model.policy, model.qf_optimizer, model.replay_buffer, settings, True, start_method)
+    try:
+        for _ in range(2):
+            time.sleep(1.5)
+            process.start_round(model.policy, model.qf_optimizer, 0, 8, model.replay_buffer, None, 64)
+            assert process.wait().steps == 8
+            process.adopt(model.policy, model.qf_optimizer)
+    finally:
+        process.close()
+    assert not process.process.is_alive()
+
+
+ORPHAN_SCRIPT = """
+import os
+from sb3_qprop import QProp
+from sb3_qprop.common.async_critic import CriticProcess
+
+model = QProp("MlpPolicy", "Pendulum-v1", n_steps=64, learning_starts=64, buffer_size=1000, seed=0).learn(64)
+process = CriticProcess(model.policy, model.qf_optimizer, model.replay_buffer, model._critic_settings(), True, "fork")
+process.start_round(model.policy, model.qf_optimizer, 0, 8, model.replay_buffer, None, 64)
+process.wait()
+print(process.process.pid, flush=True)
+os._exit(0)  # no finally, no atexit, no garbage collection: as if the main process were killed
+"""
+
+
+def test_process_exits_when_the_main_process_dies():
+    result = subprocess.run(
+        [sys.executable, "-c", ORPHAN_SCRIPT],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    pid = int(result.stdout.split()[-1])
+    deadline = time.monotonic() + 10
+    while _process_exists(pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _process_exists(pid)
 
 
 def test_learn_refused_while_a_child_imports_the_main_module(monkeypatch):

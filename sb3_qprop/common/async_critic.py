@@ -252,7 +252,8 @@ class CriticProcess:
     """
     The critic process, seen from the main process: start it, run rounds (:meth:`start_round`, then :meth:`wait` and
     :meth:`adopt`), :meth:`close` it. A daemon process; it is also stopped when this object is garbage collected or
-    the interpreter exits (``weakref.finalize``), and it exits by itself when the main process is gone.
+    the interpreter exits (``weakref.finalize``), and it exits by itself when the main process is gone (the main
+    process's end of the pipe closes, or its pid no longer exists; checked every second between rounds).
 
     :param policy: the model's policy (pickled for the critic process, which keeps its own copy)
     :param optimizer: the critics' ``torch.optim.Adam``
@@ -280,7 +281,8 @@ class CriticProcess:
         self.start_method = start_method
         context = th_mp.get_context(start_method)
         self._connection, child_connection = context.Pipe()
-        args = (child_connection, os.getpid(), cloudpickle.dumps(policy), skeleton, replay_arrays, self._shared)
+        policy_bytes = cloudpickle.dumps(policy)
+        args = (child_connection, self._connection, os.getpid(), policy_bytes, skeleton, replay_arrays, self._shared)
         self.process: BaseProcess = context.Process(  # type: ignore[attr-defined]
             target=_critic_process_main,
             args=(*args, optimizer_kwargs, settings, fused),
@@ -401,10 +403,29 @@ def _send_error(connection: Connection, error: Exception) -> None:
     connection.send(("error", error_bytes, type(error).__name__, str(error), traceback.format_exc()))
 
 
-def _next_message(connection: Connection, parent_pid: int) -> tuple[Any, ...] | None:
-    """:return: the next message from the main process, or None once the main process or its end of the pipe is gone"""
+def _process_exists(pid: int) -> bool:
+    """:return: whether process ``pid`` exists and is not a zombie"""
+    try:
+        with open(f"/proc/{pid}/stat") as file:
+            return file.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        pass
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # pragma: no cover - exists, but not ours to signal
+        return True
+    return True
+
+
+def _next_message(connection: Connection, main_pid: int) -> tuple[Any, ...] | None:
+    """
+    :return: the next message from the main process, or None once the main process is gone (its end of the pipe is
+        closed, or the process no longer exists: under fork a sibling process may hold a copy of that end)
+    """
     while not connection.poll(1.0):
-        if os.getppid() != parent_pid:  # the main process died without stopping this one
+        if not _process_exists(main_pid):
             return None
     try:
         return connection.recv()
@@ -414,7 +435,8 @@ def _next_message(connection: Connection, parent_pid: int) -> tuple[Any, ...] | 
 
 def _critic_process_main(
     connection: Connection,
-    parent_pid: int,
+    main_connection: Connection,
+    main_pid: int,
     policy_bytes: bytes,
     replay_buffer: ReplayBuffer,
     replay_arrays: dict[str, th.Tensor],
@@ -425,6 +447,7 @@ def _critic_process_main(
 ) -> None:
     """The critic process: set up its copies, then run rounds until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the main process decides
+    main_connection.close()  # this process's copy of the main process's end: its EOF then tells that the main one is gone
     th.set_num_threads(1)
     try:
         policy = cloudpickle.loads(policy_bytes)
@@ -437,7 +460,7 @@ def _critic_process_main(
         return
     connection.send(("ready", time.time()))
     while True:
-        message = _next_message(connection, parent_pid)
+        message = _next_message(connection, main_pid)
         if message is None or message[0] == "stop":
             return
         _, seed, gradient_steps, buffer_attributes, vec_normalize_env, num_timesteps = message
