@@ -12,6 +12,7 @@ import copy
 import gc
 import multiprocessing
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -247,6 +248,52 @@ def test_exception_in_critic_process_surfaces(monkeypatch):
     assert model.replay_buffer.size() == 2 * 64  # the batch held back during the round is in the buffer
 
 
+class SlowInCriticProcess(QPropPolicy):
+    """A policy whose mean network hangs in any process but the one that created it: a critic round that never ends."""
+
+    main_pid: int | None = None
+
+    def mean_actions(self, obs: th.Tensor) -> th.Tensor:
+        if os.getpid() != self.main_pid:
+            time.sleep(600)
+        return super().mean_actions(obs)
+
+
+class KillCriticProcess(BaseCallback):
+    """SIGKILLs the critic process at a step (as the kernel's OOM killer would), once its round has ended or not."""
+
+    def __init__(self, at: int, after_round: bool):
+        super().__init__()
+        self.at, self.after_round, self.process = at, after_round, None
+
+    def _on_step(self) -> bool:
+        critic_process = self.model._critic_process
+        if self.model.num_timesteps == self.at:
+            if self.after_round:
+                assert critic_process._connection.poll(60)  # the round's answer is in the pipe (not read yet)
+            self.process = critic_process.process
+            os.kill(self.process.pid, signal.SIGKILL)
+        return True
+
+
+@pytest.mark.parametrize("after_round", [False, True], ids=["during_round", "between_rounds"])
+def test_killed_critic_process_surfaces(monkeypatch, after_round):
+    """Killed during a round: the wait for it raises. Killed after its round: the start of the next one raises."""
+    policy = "MlpPolicy"
+    if not after_round:
+        monkeypatch.setattr(SlowInCriticProcess, "main_pid", os.getpid())
+        policy = SlowInCriticProcess
+    # during the collection of batch 2 (round 1 hangs) or of batch 3 (round 2 has ended)
+    killer = KillCriticProcess(at=(2 if after_round else 1) * 64 + 10, after_round=after_round)
+    model = QProp(policy, "Pendulum-v1", seed=0, **SMALL)
+    with pytest.raises(RuntimeError, match=f"critic process exited with code {-signal.SIGKILL}"):
+        model.learn(4 * 64, callback=killer)
+    assert model.num_timesteps == (3 if after_round else 2) * 64  # at the synchronisation after the kill
+    _assert_gone([killer.process])
+    assert model._n_qf_updates == (2 * 32 if after_round else 0)
+    assert model._critic_process is None
+
+
 def test_diverging_critic_surfaces():
     """The non-finite check of the critic round, in the critic process: the synchronous path's error and guarantees."""
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
@@ -314,22 +361,27 @@ def test_process_waits_between_rounds(start_method):
 
 
 ORPHAN_SCRIPT = """
-import os
+import os, sys
 from sb3_qprop import QProp
 from sb3_qprop.common.async_critic import CriticProcess
+from tests.test_async_critic import SlowInCriticProcess
 
-model = QProp("MlpPolicy", "Pendulum-v1", n_steps=64, learning_starts=64, buffer_size=1000, seed=0).learn(64)
+SlowInCriticProcess.main_pid = os.getpid()
+policy = SlowInCriticProcess if sys.argv[1] == "during_round" else "MlpPolicy"
+model = QProp(policy, "Pendulum-v1", n_steps=64, learning_starts=64, buffer_size=1000, seed=0).learn(64)
 process = CriticProcess(model.policy, model.qf_optimizer, model.replay_buffer, model._critic_settings(), True, "fork")
 process.start_round(model.policy, model.qf_optimizer, 0, 8, model.replay_buffer, None, 64)
-process.wait()
+if sys.argv[1] == "between_rounds":
+    process.wait()
 print(process.process.pid, flush=True)
 os._exit(0)  # no finally, no atexit, no garbage collection: as if the main process were killed
 """
 
 
-def test_process_exits_when_the_main_process_dies():
+@pytest.mark.parametrize("when", ["between_rounds", "during_round"])
+def test_process_exits_when_the_main_process_dies(when):
     result = subprocess.run(
-        [sys.executable, "-c", ORPHAN_SCRIPT],
+        [sys.executable, "-c", ORPHAN_SCRIPT, when],
         capture_output=True,
         text=True,
         cwd=Path(__file__).resolve().parents[1],

@@ -27,6 +27,7 @@ import copy
 import inspect
 import os
 import signal
+import threading
 import time
 import traceback
 import weakref
@@ -253,7 +254,7 @@ class CriticProcess:
     The critic process, seen from the main process: start it, run rounds (:meth:`start_round`, then :meth:`wait` and
     :meth:`adopt`), :meth:`close` it. A daemon process; it is also stopped when this object is garbage collected or
     the interpreter exits (``weakref.finalize``), and it exits by itself when the main process is gone (the main
-    process's end of the pipe closes, or its pid no longer exists; checked every second between rounds).
+    process's end of the pipe closes, or its pid no longer exists: checked every second, also during a round).
 
     :param policy: the model's policy (pickled for the critic process, which keeps its own copy)
     :param optimizer: the critics' ``torch.optim.Adam``
@@ -316,7 +317,10 @@ class CriticProcess:
         assert not self.busy, "a critic round is already running"
         self._shared.store(policy, optimizer, actor=True)
         message = ("round", seed, gradient_steps, _scalar_attributes(replay_buffer), vec_normalize_env, num_timesteps)
-        self._connection.send(message)
+        try:
+            self._connection.send(message)
+        except OSError as error:  # BrokenPipeError: the critic process is gone
+            raise self._exited() from error
         self.busy = True
 
     def wait(self) -> RoundResult:
@@ -348,15 +352,22 @@ class CriticProcess:
     def _receive(self) -> tuple[Any, ...]:
         while not self._connection.poll(0.1):
             if not self.process.is_alive() and not self._connection.poll():
-                self.process.join()
-                hint = ""
-                if self.start_method in ("spawn", "forkserver") and self.startup_seconds is None:
-                    hint = (
-                        f" With start method {self.start_method!r} the child imports the main module again: a script that "
-                        "trains at import time must do so under `if __name__ == '__main__':` (see its error above)."
-                    )
-                raise RuntimeError(f"QProp: the critic process exited with code {self.process.exitcode}.{hint}")
-        return self._connection.recv()
+                raise self._exited()
+        try:
+            return self._connection.recv()
+        except EOFError as error:  # the critic process is gone, its end of the pipe closed
+            raise self._exited() from error
+
+    def _exited(self) -> RuntimeError:
+        """:return: the error that says that the critic process exited, and with which code"""
+        self.process.join(STOP_TIMEOUT)
+        hint = ""
+        if self.start_method in ("spawn", "forkserver") and self.startup_seconds is None:
+            hint = (
+                f" With start method {self.start_method!r} the child imports the main module again: a script that "
+                "trains at import time must do so under `if __name__ == '__main__':` (see its error above)."
+            )
+        return RuntimeError(f"QProp: the critic process exited with code {self.process.exitcode}.{hint}")
 
     def adopt(self, policy: CriticPolicy, optimizer: th.optim.Optimizer) -> None:
         """Copy the critic state of the last round into ``policy``'s critics and targets and into ``optimizer``."""
@@ -419,14 +430,15 @@ def _process_exists(pid: int) -> bool:
     return True
 
 
-def _next_message(connection: Connection, main_pid: int) -> tuple[Any, ...] | None:
-    """
-    :return: the next message from the main process, or None once the main process is gone (its end of the pipe is
-        closed, or the process no longer exists: under fork a sibling process may hold a copy of that end)
-    """
-    while not connection.poll(1.0):
-        if not _process_exists(main_pid):
-            return None
+def _exit_without_main(main_pid: int) -> None:
+    """Exit this process once the main process no longer exists, also in the middle of a round (a watchdog thread)."""
+    while _process_exists(main_pid):
+        time.sleep(1.0)
+    os._exit(1)
+
+
+def _next_message(connection: Connection) -> tuple[Any, ...] | None:
+    """:return: the next message from the main process, or None once its end of the pipe is closed"""
     try:
         return connection.recv()
     except EOFError:
@@ -448,6 +460,8 @@ def _critic_process_main(
     """The critic process: set up its copies, then run rounds until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the main process decides
     main_connection.close()  # this process's copy of the main process's end: its EOF then tells that the main one is gone
+    # under fork another child of the main process may hold a copy of that end too: also watch the main process's pid
+    threading.Thread(target=_exit_without_main, args=(main_pid,), name="main process watchdog", daemon=True).start()
     th.set_num_threads(1)
     try:
         policy = cloudpickle.loads(policy_bytes)
@@ -460,7 +474,7 @@ def _critic_process_main(
         return
     connection.send(("ready", time.time()))
     while True:
-        message = _next_message(connection, main_pid)
+        message = _next_message(connection)
         if message is None or message[0] == "stop":
             return
         _, seed, gradient_steps, buffer_attributes, vec_normalize_env, num_timesteps = message
