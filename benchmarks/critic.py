@@ -44,6 +44,9 @@ For each env in ``--envs`` and each critic option in ``--options``:
     python benchmarks/critic.py --envs Pendulum-v1 --train-steps 2000 --n-steps 200 --learning-starts 400 \\
         --qf-updates-ratio 0.25 --reference-steps 800 --replay-states 1000 --output /tmp/critic   # smoke run
     python benchmarks/critic.py --from-json docs/benchmarks/critic.json   # rewrite critic.md only
+
+critic.json is written after every run, so an interrupted benchmark keeps what it measured. A ``notes`` list in it (a
+reading written by hand after the run) is rendered under the Reading of critic.md, also by ``--from-json``.
 """
 
 import argparse
@@ -504,11 +507,16 @@ def reading(result: dict) -> list[str]:
             f"{option} {row['gradients']['gae_batch']['row_cosine_mean']:.3f}" for option, row in last.items()
         )
         halves = ", ".join(f"{option} {row['reference']['half_split_cosine']:.3f}" for option, row in last.items())
+        own = ", ".join(
+            f"{option} {optional(row['gradients']['gae_batch']['cosine_mean_net_noise_corrected'])}"
+            for option, row in last.items()
+        )
         lines.append(
             f"- {env_id}: for scale, one training batch's own GAE estimate has a leave-one-out cosine of {one_batch} to "
-            f"the other batches' mean; the two halves of the reference have a cosine of {halves}: the reference is "
-            "itself noisy, which bounds every cosine below 1 (the noise-corrected column estimates the cosine to the "
-            "true gradient; it is itself noisy and can leave [-1, 1])."
+            f"the other batches' mean; the two halves of the reference have a cosine of {halves}, and the estimated "
+            f"cosine of g* to the true gradient is {own}: the reference is itself noisy, which bounds every cosine "
+            "below 1 (the noise-corrected columns estimate the cosines to the true gradient; they are themselves noisy "
+            "and can leave [-1, 1])."
         )
         correlations = [row["correlation"]["pooled"] for row in last.values()]
         times = {option: row["train_cpu_s"] for option, row in last.items()}
@@ -526,6 +534,8 @@ def reading(result: dict) -> list[str]:
         "variate, in their policy, so each row measures a different policy at the snapshot. Read differences as "
         "differences of these runs, not of the options in general."
     )
+    if result.get("notes"):  # a reading written by hand after the run, kept in the json so that --from-json keeps it
+        lines += ["", *result["notes"]]
     return lines
 
 
@@ -556,7 +566,10 @@ def to_markdown(result: dict) -> str:
         "",
         "Cosines are to the reference g*, over all actor parameters / over the mean network only (the DPG has no "
         f"log_std component), with the 95% bootstrap interval of the mean-network cosine ({setup['n_bootstrap']} "
-        "resamples of the reference batches, paired with the batch DPG; the replay groups resampled independently). cos"
+        "resamples of the reference batches, paired with the batch DPG; the replay groups resampled independently; a "
+        "percentile interval: a resampled reference is noisier than the reference itself, so the resampled cosines are "
+        "biased low and the interval can sit below the point estimate where the reference is noisy, read it as a "
+        "spread and the noise-corrected columns for the bias). cos"
         " one GAE batch (LOO): one reference batch's own GAE estimate against the mean of the other batches (mean ± std"
         " over batches, mean network), what one training batch gives without the critic. corr(A_hat, A_bar): pooled "
         "over the reference batches. Q mean and TD loss: Q_w(s, a) and the MSE to the option's own target on the replay"
