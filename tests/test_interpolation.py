@@ -1,8 +1,10 @@
 """The interpolated estimator g(nu) (Appendix C, Eq. 17; IPG) and the automatic choice of nu."""
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch as th
+from stable_baselines3.common.logger import configure
 
 from sb3_qprop import QProp
 from sb3_qprop.common.interpolation import (
@@ -238,3 +240,28 @@ def test_log_std_keeps_its_on_policy_gradient():
     for name, value in g_one.items():
         if name != "log_std":
             assert th.allclose(value, g_dpg[name], rtol=1e-5, atol=1e-7), name
+
+
+@pytest.mark.parametrize("replay_trust_region", [False, True])
+def test_replay_trust_region_bounds_the_kl_on_replay_states(tmp_path, replay_trust_region):
+    """With replay_trust_region the step's KL on the replay states stays within target_kl, as on the batch."""
+    model = QProp(
+        "MlpPolicy",
+        "Pendulum-v1",
+        n_steps=256,
+        learning_starts=256,
+        nu=1.0,
+        off_policy_batch_size=512,
+        replay_trust_region=replay_trust_region,
+        target_kl=0.01,
+        seed=0,
+    )
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(256 * 8)
+    progress = pd.read_csv(tmp_path / "progress.csv")
+    replay_kl = progress["train/kl_divergence_replay"].dropna()
+    assert len(replay_kl) >= 5 and (progress["train/kl_divergence"].dropna() <= 0.01 + 1e-6).all()
+    if replay_trust_region:
+        assert (replay_kl <= 0.01 + 1e-6).all(), replay_kl.tolist()
+    else:  # the bound on the batch states alone lets the policy move further on the replay states
+        assert replay_kl.max() > 0.01, replay_kl.tolist()

@@ -133,6 +133,10 @@ class QProp(OnPolicyAlgorithm):
         network's gradient only and the log-std keeps its on-policy gradient at full weight (the Fisher of a Gaussian
         policy is block-diagonal in mu and log sigma, so the two blocks are separate estimation problems); with
         ``"auto"``, nu is then chosen from the mean network's gradients alone
+    :param replay_trust_region: With nu != 0 and ``policy_update="trpo"``: bound the step's KL divergence on the
+        replay states by ``target_kl`` too, not only on the batch states. The off-policy term pushes the policy where
+        the replay states are, and unbounded there the step's KL on them was measured at 10 to 15 times the batch's
+        (HalfCheetah-v5, ``nu="auto"``); IPG's bias bound grows with that distance. Not yet benchmarked.
     :param fused_critic: Train the critic through ``FusedCriticTrainer`` (hand-written backward pass, flat Adam), which
         computes the same updates as the autograd path several times faster; it applies to the default ReLU critic
         with Adam, other critics use autograd. It relies on two private torch operations: where they are missing or
@@ -209,6 +213,7 @@ class QProp(OnPolicyAlgorithm):
         off_policy_window: int | None = None,
         nu_horizon: float = 10.0,
         interpolate_log_std: bool = True,
+        replay_trust_region: bool = False,
         fused_critic: bool = True,
         async_critic: bool = False,
         async_critic_start_method: str = "spawn",
@@ -255,6 +260,7 @@ class QProp(OnPolicyAlgorithm):
         self.off_policy_window = off_policy_window
         self.nu_horizon = nu_horizon
         self.interpolate_log_std = interpolate_log_std
+        self.replay_trust_region = replay_trust_region
         self.fused_critic = fused_critic
         self.async_critic = async_critic
         self.async_critic_start_method = async_critic_start_method
@@ -790,12 +796,17 @@ class QProp(OnPolicyAlgorithm):
         actor_params: list[nn.Parameter],
         surrogate: Callable[[], tuple[th.Tensor, Distribution]],
         old_distribution: Distribution,
+        replay: tuple[th.Tensor, Distribution] | None = None,
     ) -> tuple[bool, float]:
         """
         Natural gradient step: CG on the Fisher (KL Hessian), step to the KL bound, backtracking line search on the
         full surrogate (Q term included) under the KL bound.
 
-        :return: line-search success, KL of the accepted step
+        :param replay: (replay states, the old policy's distribution on them) for ``replay_trust_region``: the KL on
+            the replay states is then bounded by ``target_kl`` too. The direction solves (F_batch + F_replay) d = g,
+            the step is scaled so that the larger of the two quadratic KL models meets ``target_kl``, and the line
+            search requires both KLs within it.
+        :return: line-search success, KL of the accepted step (on the batch states)
         """
         objective, distribution = surrogate()
         kl_div = kl_divergence(distribution, old_distribution).mean()
@@ -803,9 +814,20 @@ class QProp(OnPolicyAlgorithm):
         _check_finite(policy_gradient.detach().cpu().numpy(), "policy gradient", self.num_timesteps)
         grad_kl = flat_grad(kl_div, actor_params, create_graph=True, retain_graph=True)
 
-        hessian_vector_product = partial(self.hessian_vector_product, actor_params, grad_kl)
-        search_direction = conjugate_gradient_solver(hessian_vector_product, policy_gradient, max_iter=self.cg_max_steps)
-        curvature = float(search_direction @ hessian_vector_product(search_direction, retain_graph=False))
+        products = [partial(self.hessian_vector_product, actor_params, grad_kl)]
+        if replay is not None:
+            replay_observations, old_replay_distribution = replay
+            replay_kl = kl_divergence(self.policy.get_distribution(replay_observations), old_replay_distribution).mean()
+            grad_replay_kl = flat_grad(replay_kl, actor_params, create_graph=True, retain_graph=True)
+            products.append(partial(self.hessian_vector_product, actor_params, grad_replay_kl))
+
+        def fisher_product(vector: th.Tensor) -> th.Tensor:
+            # the sum of the Fishers, damped once
+            extra = sum(product(vector) - self.cg_damping * vector for product in products[1:])
+            return products[0](vector) + extra
+
+        search_direction = conjugate_gradient_solver(fisher_product, policy_gradient, max_iter=self.cg_max_steps)
+        curvature = max(float(search_direction @ product(search_direction, retain_graph=False)) for product in products)
         if not (np.isfinite(curvature) and curvature > 0):
             return False, 0.0
         max_step = np.sqrt(2 * self.target_kl / curvature)
@@ -817,7 +839,11 @@ class QProp(OnPolicyAlgorithm):
                 copy_flat_into(actor_params, original_params + step_fraction * max_step * search_direction)
                 new_objective, new_distribution = surrogate()
                 new_kl = kl_divergence(new_distribution, old_distribution).mean().item()
-                if new_kl <= self.target_kl and new_objective.item() > old_objective:
+                bound_kl = new_kl
+                if replay is not None:
+                    new_replay_distribution = self.policy.get_distribution(replay[0])
+                    bound_kl = max(new_kl, kl_divergence(new_replay_distribution, replay[1]).mean().item())
+                if bound_kl <= self.target_kl and new_objective.item() > old_objective:
                     return True, new_kl
                 step_fraction *= self.line_search_shrinking_factor
             copy_flat_into(actor_params, original_params)
@@ -931,7 +957,10 @@ class QProp(OnPolicyAlgorithm):
             if replay_observations is not None:
                 old_replay_distribution = copy.copy(self.policy.get_distribution(replay_observations))
         if self.policy_update == "trpo":
-            success, kl_div = self._trpo_step(actor_params, surrogate, old_distribution)
+            replay = None
+            if self.replay_trust_region and replay_observations is not None:
+                replay = (replay_observations, old_replay_distribution)
+            success, kl_div = self._trpo_step(actor_params, surrogate, old_distribution, replay)
             self.logger.record("train/is_line_search_success", float(success))
         else:
             kl_div = self._adam_step(actor_params, surrogate, old_distribution, observations)
