@@ -74,6 +74,7 @@ from variance import cosine, flatten, freeze, parameter_snapshot
 
 from sb3_qprop import QProp
 from sb3_qprop.common.control_variate import control_variate_stats
+from sb3_qprop.common.critic import td_target
 from sb3_qprop.qprop.qprop import _flat_gradient
 
 _TD3_SIZES: dict[str, Any] = {
@@ -178,8 +179,10 @@ def replay_critic_statistics(model: QProp, n_states: int, n_groups: int) -> tupl
         next_actions = model.policy.mean_actions(next_observations)
         if model.target_policy_noise > 0:
             next_actions = next_actions + model._target_policy_noise(next_actions)
-        next_q = th.stack([target(next_observations, next_actions) for target in model.policy.q_target_networks()])
-        target_q = data.rewards.flatten() + model.gamma * (1.0 - data.dones.flatten()) * next_q.amin(dim=0)
+        not_done_discounts = model.gamma * (1.0 - data.dones)
+        target_q = td_target(
+            model.policy.q_target_networks(), data.rewards, next_observations, next_actions, not_done_discounts
+        )
         q_values = model.policy.qf(observations, data.actions.float())
     statistics = {
         "n_states": len(observations),

@@ -68,6 +68,27 @@ class QNetwork(nn.Module):
         return self.joint_net(th.cat([hidden, actions], dim=1)).squeeze(-1)
 
 
+def td_target(
+    qf_targets: list[nn.Module],
+    rewards: th.Tensor,
+    next_observations: th.Tensor,
+    next_actions: th.Tensor,
+    not_done_discounts: th.Tensor,
+) -> th.Tensor:
+    """
+    The TD target of Eq. 13, y = r + discount (1 - done) min_i Q_target_i(s', a'): with one target network Q-Prop's
+    (DDPG's), with several TD3's clipped double-Q (Fujimoto et al., 2018). No gradient flows through it.
+
+    :param rewards: shape (batch, 1)
+    :param not_done_discounts: discount * (1 - done), shape (batch, 1); the discount is gamma, or gamma^n for the
+        n-step returns of SB3's ``NStepReplayBuffer`` (its samples' ``discounts``)
+    :return: y, shape (batch,)
+    """
+    with th.no_grad():
+        next_q = th.stack([qf_target(next_observations, next_actions) for qf_target in qf_targets]).amin(dim=0)
+        return rewards.flatten() + not_done_discounts.flatten() * next_q
+
+
 def ensemble_critic_update(
     qfs: list[nn.Module],
     qf_targets: list[nn.Module],
@@ -80,16 +101,14 @@ def ensemble_critic_update(
     not_done_discounts: th.Tensor,
 ) -> th.Tensor:
     """
-    One autograd step of TD3's clipped double-Q learning (Fujimoto et al., 2018) for several critics:
-    y = r + discount (1 - done) min_i Q_target_i(s', a'), and the sum of the critics' MSEs to that one target.
+    One autograd gradient step of Eq. 13 for one or several critics: each critic's MSE to the one :func:`td_target`
+    (the minimum over the target networks), their sum minimised by ``optimizer.step()``.
 
     :param rewards: shape (batch, 1)
-    :param not_done_discounts: discount * (1 - done), shape (batch, 1)
+    :param not_done_discounts: discount * (1 - done), shape (batch, 1) (see :func:`td_target`)
     :return: the loss of the first critic (the one the policy uses), detached
     """
-    with th.no_grad():
-        next_q = th.stack([qf_target(next_observations, next_actions) for qf_target in qf_targets]).amin(dim=0)
-        target_q = rewards.flatten() + not_done_discounts.flatten() * next_q
+    target_q = td_target(qf_targets, rewards, next_observations, next_actions, not_done_discounts)
     losses = [F.mse_loss(qf(observations, actions), target_q) for qf in qfs]
     optimizer.zero_grad(set_to_none=True)
     th.stack(losses).sum().backward()
@@ -109,22 +128,15 @@ def critic_update(
     not_done_discounts: th.Tensor,
 ) -> th.Tensor:
     """
-    One autograd gradient step of Eq. 13 on a minibatch: y = r + discount (1 - done) Q_target(s', mu(s')),
-    loss = MSE(Q_w(s, a), y), then ``optimizer.step()``.
+    One autograd gradient step of Eq. 13 on a minibatch for a single critic: y = r + discount (1 - done)
+    Q_target(s', mu(s')), loss = MSE(Q_w(s, a), y), then ``optimizer.step()`` (:func:`ensemble_critic_update` with
+    one critic).
 
-    :param rewards: shape (batch, 1)
-    :param not_done_discounts: discount * (1 - done), shape (batch, 1); the discount is gamma, or gamma^n for the
-        n-step returns of SB3's ``NStepReplayBuffer`` (its samples' ``discounts``)
     :return: the loss, detached
     """
-    with th.no_grad():
-        next_q = qf_target(next_observations, next_mean_actions)
-        target_q = rewards.flatten() + not_done_discounts.flatten() * next_q
-    loss = F.mse_loss(qf(observations, actions), target_q)
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
-    return loss.detach()
+    return ensemble_critic_update(
+        [qf], [qf_target], optimizer, observations, actions, rewards, next_observations, next_mean_actions, not_done_discounts
+    )
 
 
 def polyak_lerp_(target_params: list[th.Tensor], params: list[th.Tensor], tau: float) -> None:

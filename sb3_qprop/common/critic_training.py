@@ -14,7 +14,7 @@ import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_qprop.common.critic import QNetwork, critic_update, ensemble_critic_update, polyak_lerp_
+from sb3_qprop.common.critic import QNetwork, ensemble_critic_update, polyak_lerp_
 from sb3_qprop.common.fast_critic import FusedCriticTrainer
 
 
@@ -133,11 +133,8 @@ def train_critic(
         for minibatch in zip(*(column.view(steps, batch_size, -1).unbind(0) for column in columns), strict=True):
             if trainer is not None:
                 td_errors.append(trainer(*minibatch))
-            elif len(qfs) > 1:
-                losses.append(ensemble_critic_update(qfs, qf_targets, optimizer, *minibatch))
-                polyak_lerp_(qf_target_params, qf_params, settings.tau)
             else:
-                losses.append(critic_update(qf, qf_targets[0], optimizer, *minibatch))
+                losses.append(ensemble_critic_update(qfs, qf_targets, optimizer, *minibatch))
                 polyak_lerp_(qf_target_params, qf_params, settings.tau)
     # the MSE of every step, averaged (equal minibatch sizes)
     mean_loss = (th.cat(td_errors).square().mean() if td_errors else th.stack(losses).mean()).item()
