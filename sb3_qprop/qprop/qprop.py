@@ -361,15 +361,12 @@ class QProp(OnPolicyAlgorithm):
             raise ValueError(f"tau must be in (0, 1], got {self.tau}")
         if not 0 < self.line_search_shrinking_factor < 1:
             raise ValueError(f"line_search_shrinking_factor must be in (0, 1), got {self.line_search_shrinking_factor}")
-        nu = self.nu
-        if isinstance(nu, bool) or not (nu == "auto" or (isinstance(nu, (int, float)) and 0 <= nu <= 1)):  # NaN too
-            raise ValueError(f"nu must be a float in [0, 1] or 'auto', got {nu!r}")
-        for name in ("off_policy_batch_size", "off_policy_window"):
-            value = getattr(self, name)
-            if not (value is None and name == "off_policy_window") and not (
-                isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1
-            ):
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if not (self.nu == "auto" or _is_weight(self.nu)):
+            raise ValueError(f"nu must be a float in [0, 1] or 'auto', got {self.nu!r}")
+        if not _is_count(self.off_policy_batch_size):
+            raise ValueError(f"off_policy_batch_size must be an integer >= 1, got {self.off_policy_batch_size!r}")
+        if not (self.off_policy_window is None or _is_count(self.off_policy_window)):
+            raise ValueError(f"off_policy_window must be an integer >= 1, got {self.off_policy_window!r}")
         if self.qf_batch_size > self.buffer_size:
             raise ValueError(f"qf_batch_size={self.qf_batch_size} is larger than buffer_size={self.buffer_size}")
         if self.replay_buffer_kwargs.get("gamma", self.gamma) != self.gamma:
@@ -1029,7 +1026,7 @@ class QProp(OnPolicyAlgorithm):
             raise ValueError(f"Unknown eta_mode {eta_mode!r}, expected one of {ETA_MODES}")
         if nu is None:
             nu = self._last_nu if self.nu == "auto" else float(self.nu)
-        if not (isinstance(nu, (int, float)) and 0 <= nu <= 1):
+        if not _is_weight(nu):
             raise ValueError(f"nu must be a float in [0, 1], got {nu!r}")
         if nu > 0 and (self.replay_buffer is None or self.replay_buffer.size() == 0):
             raise ValueError("nu > 0 needs replay states: train the model first (or load a replay buffer)")
@@ -1087,8 +1084,7 @@ class QProp(OnPolicyAlgorithm):
             nu,
             replay_observations,
         )
-        gradients = th.autograd.grad(objective, [param for _, param in named_params], allow_unused=True)
-        gradients = [th.zeros_like(p) if g is None else g for (_, p), g in zip(named_params, gradients, strict=True)]
+        gradients = _gradients(objective, [param for _, param in named_params])
         return {name: gradient.detach() for (name, _), gradient in zip(named_params, gradients, strict=True)}
 
     def _excluded_save_params(self) -> list[str]:
@@ -1147,10 +1143,25 @@ def _new_async_critic_stats() -> dict[str, Any]:
     return {"rounds": 0, "wait_seconds": 0.0, "round_seconds": 0.0, "startup_seconds": None}
 
 
-def _flat_gradient(output: th.Tensor, params: list[nn.Parameter]) -> th.Tensor:
-    """:return: d output / d params as one flat vector, with zeros for the parameters ``output`` does not use"""
+def _gradients(output: th.Tensor, params: list[nn.Parameter]) -> list[th.Tensor]:
+    """:return: d output / d param for each of ``params``, zeros for the parameters ``output`` does not use"""
     gradients = th.autograd.grad(output, params, allow_unused=True)
-    return th.cat([(th.zeros_like(p) if g is None else g).flatten() for p, g in zip(params, gradients, strict=True)])
+    return [th.zeros_like(param) if gradient is None else gradient for param, gradient in zip(params, gradients, strict=True)]
+
+
+def _flat_gradient(output: th.Tensor, params: list[nn.Parameter]) -> th.Tensor:
+    """:return: :func:`_gradients` as one flat vector"""
+    return th.cat([gradient.flatten() for gradient in _gradients(output, params)])
+
+
+def _is_weight(value: Any) -> bool:
+    """:return: whether ``value`` is a number in [0, 1] (not a bool; NaN is not)"""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and 0 <= value <= 1
+
+
+def _is_count(value: Any) -> bool:
+    """:return: whether ``value`` is an integer >= 1 (not a bool)"""
+    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and value >= 1
 
 
 def _check_finite(values: np.ndarray, what: str, num_timesteps: int) -> None:
