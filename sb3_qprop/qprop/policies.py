@@ -69,27 +69,28 @@ class QPropPolicy(ActorCriticPolicy):
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
         assert isinstance(self.observation_space, spaces.Box) and isinstance(self.action_space, spaces.Box)
-        self.qf = QNetwork(
-            self.observation_space,
-            self.action_space,
-            self.qf_net_arch,
-            self.qf_activation_fn,
-            self.qf_action_layer,
-            normalize_images=self.normalize_images,
-        )
+        self.qf = self._make_critic()
         self.qf_target = copy.deepcopy(self.qf)
         self.qf_target.requires_grad_(False)
         # TD3's clipped double-Q: n_critics - 1 more critics, trained on the same (minimum) target; the policy's
         # terms (A_bar, the analytic and the off-policy term) use qf alone. Empty for n_critics = 1.
-        self.qf_twins = nn.ModuleList(
-            QNetwork(self.observation_space, self.action_space, self.qf_net_arch, self.qf_activation_fn, self.qf_action_layer)
-            for _ in range(self.n_critics - 1)
-        )
+        self.qf_twins = nn.ModuleList(self._make_critic() for _ in range(self.n_critics - 1))
         self.qf_twin_targets = copy.deepcopy(self.qf_twins)
         self.qf_twin_targets.requires_grad_(False)
         # Rebuild the SB3 optimizer over the value function only (it must not touch the actor or Q_w).
         self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
             self.value_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+        )
+
+    def _make_critic(self) -> QNetwork:
+        """:return: a new critic Q_w of this policy's critic settings (``qf_*``, ``normalize_images``)"""
+        return QNetwork(
+            self.observation_space,  # type: ignore[arg-type]
+            self.action_space,  # type: ignore[arg-type]
+            self.qf_net_arch,
+            self.qf_activation_fn,
+            self.qf_action_layer,
+            normalize_images=self.normalize_images,
         )
 
     def _actor_parameter_ids(self) -> set[int]:
