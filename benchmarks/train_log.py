@@ -23,6 +23,7 @@ DEFAULT_KEYS = (
     "train/kl_divergence_replay",
     "train/nu_critic_cosine",
     "train/nu_noise_ratio",
+    "train/nu_critic_evidence",
     "train/corr_adv_taylor",
     "train/std",
 )

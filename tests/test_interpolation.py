@@ -10,6 +10,7 @@ from sb3_qprop import QProp
 from sb3_qprop.common.interpolation import (
     GradientMoments,
     RunningMean,
+    confident_moments,
     direction_cosine,
     gradient_moments,
     interpolation_weight,
@@ -191,8 +192,10 @@ def test_auto_nu_on_the_bandit(interpolate_log_std):
     assert th.nn.functional.cosine_similarity(action_gradient, true_action_gradient).item() > 0.9
     model.nu, model.interpolate_log_std = "auto", interpolate_log_std
     model.learn(10 * BATCH, reset_num_timesteps=False)
-    # on the mean network alone the batch is less noisy than on the log-std too (0.65 here against 1.0)
-    assert model._last_nu > (0.8 if interpolate_log_std else 0.5)
+    # On the mean network alone the batch is far less noisy: over the horizon of 10 iterations its noise is about a
+    # twentieth of |g*|^2, so the rule has little to gain from the critic (and its evidence B is shrunk by its noise
+    # first): nu stays small there, but above 0 (0.84 and 0.19 here).
+    assert model._last_nu > (0.6 if interpolate_log_std else 0.1)
 
     model.qf_updates_ratio = 0.0  # no more critic training: the random critic stays
     model._nu_moments = RunningMean(0.9)
@@ -200,7 +203,7 @@ def test_auto_nu_on_the_bandit(interpolate_log_std):
         for param in model.policy.qf.parameters():
             param.copy_(3.0 * th.randn_like(param))
     model.learn(10 * BATCH, reset_num_timesteps=False)
-    assert model._last_nu < 0.2
+    assert model._last_nu < 0.05
 
 
 @pytest.mark.parametrize(
@@ -265,3 +268,53 @@ def test_replay_trust_region_bounds_the_kl_on_replay_states(tmp_path, replay_tru
         assert (replay_kl <= 0.01 + 1e-6).all(), replay_kl.tolist()
     else:  # the bound on the batch states alone lets the policy move further on the replay states
         assert replay_kl.max() > 0.01, replay_kl.tolist()
+
+
+def test_cross_variance_is_the_error_of_b():
+    """cross_var estimates the variance of B over draws of the batch and of the replay states."""
+    generator = th.Generator().manual_seed(4)
+    true_gradient, off_mean = th.randn(20, generator=generator), th.randn(20, generator=generator)
+    draws = [_moments(true_gradient, off_mean, 1.0, 0.5, seed=seed)[2] for seed in range(2000)]
+    empirical = np.var([moments.cross for moments in draws])
+    assert np.mean([moments.cross_var for moments in draws]) == pytest.approx(empirical, rel=0.1)
+
+
+def test_running_mean_variance_of_b():
+    """The averaged cross_var is the variance of the weighted mean: sum w_i^2 v_i / (sum w_i)^2."""
+    average = RunningMean(0.5)
+    average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0, cross_var=4.0))
+    second = average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0, cross_var=2.0))
+    # weights 0.25 and 0.5 (sum 0.75)
+    assert second.cross_var == pytest.approx((0.25**2 * 4.0 + 0.5**2 * 2.0) / 0.75**2)
+
+
+def test_confidence_bound_refuses_a_critic_without_evidence():
+    """
+    g* = 0 (the batch gradient is pure noise) and a critic whose gradient is some fixed vector: B is an inner
+    product with noise, positive half of the time. Without the bound the rule often trusts the critic; with it, the
+    critic earns nu > 0 in few draws (it needs B beyond 2 standard errors from 8 segments: t with 7 degrees of
+    freedom, ~4%).
+    An exact critic with a clear signal keeps a high nu.
+    """
+    generator = th.Generator().manual_seed(5)
+    off_mean = th.randn(50, generator=generator)
+    trusted = {0.0: 0, 2.0: 0}
+    for seed in range(400):
+        _, _, moments = _moments(th.zeros(50), off_mean, on_noise=1.0, off_noise=0.05, seed=seed)
+        for confidence in trusted:
+            trusted[confidence] += interpolation_weight(moments, horizon=10, confidence=confidence) > 0.1
+    assert trusted[0.0] > 0.25 * 400  # 119 of 400 here
+    assert trusted[2.0] < 0.05 * 400  # 6 of 400
+    true_gradient = th.randn(50, generator=generator)
+    _, _, moments = _moments(true_gradient, 0.1 * true_gradient, on_noise=5.0, off_noise=1e-3)
+    assert moments.trace_on > 2 * true_gradient.square().sum()
+    assert interpolation_weight(moments, horizon=10, confidence=2.0) > 0.9
+
+
+def test_cauchy_schwarz_floor():
+    """A significant B with an A estimated below B^2 / C: A is floored at B^2 / C."""
+    moments = GradientMoments(true_sq=-1.0, cross=4.0, off_sq=2.0, trace_on=10.0, trace_off=0.0, cross_var=1.0)
+    bounded = confident_moments(moments, confidence=2.0)
+    assert bounded.cross == pytest.approx(4.0 * (1 - 4.0 * 1.0 / 16.0))  # 4 standard errors: shrunk by 1 - 2^2 / 4^2
+    assert bounded.true_sq == pytest.approx(3.0**2 / 2.0)
+    assert confident_moments(moments._replace(cross_var=16.0), 2.0).true_sq == -1.0  # no evidence: A as it is

@@ -23,6 +23,16 @@ comes from K time segments of the batch (:func:`mean_and_trace`), tr S_off from 
 moments are averaged across iterations before nu is chosen (:class:`RunningMean`). The rule is scale-free: scaling
 g_off changes the best nu, not the best direction. It gives nu = 0 for a critic whose gradient is uncorrelated
 with g* (B = 0) and nu -> 1 for an exact critic when g_on is noise (A << tr S / H).
+
+The critic's evidence. Where g_on is mostly noise, the estimate A is about 0 and the rule's only evidence for the
+critic is B, itself an inner product with that noise: a B that is positive by chance made the plain rule trust
+the critic (nu -> 1, measured on HalfCheetah, where the estimated tr S / |g*|^2 was 20 to 100). So a positive B is
+shrunk by its noise, B max(0, 1 - z^2 se(B)^2 / B^2) (a positive-part James-Stein factor): it counts as 0 below z
+standard errors and nearly in full far above them. se(B)^2 is estimated from the same segments
+(:attr:`GradientMoments.cross_var`) and averaged across iterations as the variance of a weighted mean. (A plain
+lower bound B - z se(B) was tried first: with C kept, it made even a critic 4 to 10 standard errors strong look
+misaligned, and nu fell from 1 to 0.03 on the test bandit.) Cauchy-Schwarz (B^2 <= A C) then floors A at B^2 / C,
+so a significant B is not paired with an A that says g* = 0.
 """
 
 from typing import NamedTuple
@@ -59,6 +69,7 @@ class GradientMoments(NamedTuple):
     off_sq: float  # C = |E g_off|^2
     trace_on: float  # tr S, the variance of g_on
     trace_off: float  # tr S_off, the variance of g_off
+    cross_var: float = 0.0  # the variance of the estimate of B
 
 
 def gradient_moments(on_segments: th.Tensor, off_segments: th.Tensor) -> tuple[th.Tensor, th.Tensor, GradientMoments]:
@@ -69,12 +80,17 @@ def gradient_moments(on_segments: th.Tensor, off_segments: th.Tensor) -> tuple[t
     """
     g_on, trace_on = mean_and_trace(on_segments)
     g_off, trace_off = mean_and_trace(off_segments)
+    # B = <g_on, g_off> is linear in each factor: its variance is that of <g_on, g_off> over the on-policy segments
+    # with g_off fixed, plus that over the replay groups with g_on fixed (the product of the two noises is of
+    # second order and left out)
+    cross_var = mean_and_trace((on_segments @ g_off)[:, None]).trace + mean_and_trace((off_segments @ g_on)[:, None]).trace
     moments = GradientMoments(
         true_sq=g_on.square().sum().item() - trace_on,
         cross=(g_on @ g_off).item(),
         off_sq=g_off.square().sum().item() - trace_off,
         trace_on=trace_on,
         trace_off=trace_off,
+        cross_var=cross_var,
     )
     return g_on, g_off, moments
 
@@ -91,13 +107,34 @@ def direction_cosine(nu: th.Tensor, moments: GradientMoments, horizon: float) ->
     return numerator / second_moment.clamp_min(1e-30).sqrt()
 
 
-def interpolation_weight(moments: GradientMoments, horizon: float, resolution: int = 1001) -> float:
+def confident_moments(moments: GradientMoments, confidence: float) -> GradientMoments:
+    """
+    :param moments: the (averaged) moments
+    :param confidence: z: a positive B counts only beyond z standard errors
+    :return: the moments with a positive B shrunk to B max(0, 1 - z^2 se(B)^2 / B^2) and A floored at B^2 / C
+        (Cauchy-Schwarz)
+    """
+    cross_var = max(moments.cross_var, 0.0)
+    cross = moments.cross
+    if cross > 0:
+        cross *= max(0.0, 1.0 - confidence**2 * cross_var / cross**2)
+    true_sq = moments.true_sq
+    if cross > 0 and moments.off_sq > 0:
+        true_sq = max(true_sq, cross**2 / moments.off_sq)
+    return moments._replace(true_sq=true_sq, cross=cross)
+
+
+def interpolation_weight(moments: GradientMoments, horizon: float, confidence: float = 0.0, resolution: int = 1001) -> float:
     """
     :param moments: the (averaged) moments of the two estimates
     :param horizon: H, the number of iterations over which noise averages out and bias adds up
+    :param confidence: z of the lower confidence bound on B (:func:`confident_moments`); 0 takes the
+        moments as they are
     :param resolution: points of the grid over [0, 1] on which cos_H(nu) is maximised
     :return: the nu in [0, 1] that maximises the expected cosine between H steps of g(nu) and the true gradient
     """
+    if confidence > 0:
+        moments = confident_moments(moments, confidence)
     grid = th.linspace(0.0, 1.0, resolution, dtype=th.float64)
     return float(grid[direction_cosine(grid, moments, horizon).argmax()])
 
@@ -105,7 +142,8 @@ def interpolation_weight(moments: GradientMoments, horizon: float, resolution: i
 class RunningMean:
     """
     Exponential moving average of :class:`GradientMoments` across iterations, with Adam's bias correction: the first
-    value is taken as it is, later ones enter with weight ``1 - decay``.
+    value is taken as it is, later ones enter with weight ``1 - decay``. ``cross_var``, the variance of the estimate
+    of B, is averaged as the variance of that weighted mean of independent estimates, sum w_i^2 v_i / (sum w_i)^2.
     """
 
     def __init__(self, decay: float):
@@ -114,9 +152,12 @@ class RunningMean:
         self.decay = decay
         self.average = np.zeros(len(GradientMoments._fields))
         self.weight = 0.0
+        self.square_weighted_var = 0.0
 
     def update(self, moments: GradientMoments) -> GradientMoments:
         """:return: the average including ``moments``"""
         self.average = self.decay * self.average + (1 - self.decay) * np.asarray(moments, dtype=np.float64)
         self.weight = self.decay * self.weight + (1 - self.decay)
-        return GradientMoments(*(float(value) for value in self.average / self.weight))
+        self.square_weighted_var = self.decay**2 * self.square_weighted_var + (1 - self.decay) ** 2 * moments.cross_var
+        average = GradientMoments(*(float(value) for value in self.average / self.weight))
+        return average._replace(cross_var=self.square_weighted_var / self.weight**2)

@@ -43,9 +43,11 @@ SelfQProp = TypeVar("SelfQProp", bound="QProp")
 
 POLICY_UPDATES = ("trpo", "adam")
 ANALYTIC_SCALINGS = ("consistent", "original")
-#: nu="auto": time segments of the batch (and groups of replay states) for tr S, and the decay of the averages
+#: nu="auto": time segments of the batch (and groups of replay states) for tr S, the decay of the averages, and the
+#: standard errors below which the critic's evidence B counts as 0 (:func:`~sb3_qprop.common.interpolation.confident_moments`)
 AUTO_NU_SEGMENTS = 8
 AUTO_NU_DECAY = 0.9
+AUTO_NU_CONFIDENCE = 2.0
 
 
 class QProp(OnPolicyAlgorithm):
@@ -781,7 +783,9 @@ class QProp(OnPolicyAlgorithm):
             cosine = moments.cross / np.sqrt(moments.true_sq * moments.off_sq) if positive else 0.0
             self.logger.record("train/nu_critic_cosine", cosine)  # estimated cos(E g_off, g*)
             self.logger.record("train/nu_noise_ratio", moments.trace_on / max(abs(moments.true_sq), 1e-30))
-            nu = interpolation_weight(moments, self.nu_horizon)
+            # B in standard errors: the critic earns nu > 0 only above AUTO_NU_CONFIDENCE
+            self.logger.record("train/nu_critic_evidence", moments.cross / max(np.sqrt(moments.cross_var), 1e-30))
+            nu = interpolation_weight(moments, self.nu_horizon, confidence=AUTO_NU_CONFIDENCE)
         else:
             (g_on,), (g_off,), nu = on_policy, off_policy, float(self.nu)
         on_norm, off_norm = (1 - nu) * g_on.norm().item(), nu * g_off.norm().item()
