@@ -71,8 +71,17 @@ HalfCheetah-v5:
   <<: *mujoco-defaults
   target_kl: 0.04
 
+# Hopper only: the interpolated estimator with the automatic nu (biased: it trades bias for variance; see
+# docs/qprop.md), nu on the mean network, the replay states' KL bounded too. Measured (docs/benchmarks/auto_nu.md,
+# 3 seeds, 300k steps): mean of the eval curve 2352 +- 156 against 1864 +- 374 with nu = 0 (better on every seed)
+# and TRPO's 2270 +- 327; final return 3470 +- 98 against 3021 +- 452 and 3453 +- 100. Not on Walker2d, where the
+# same setting lost (825 +- 244 against 1502 +- 305 with nu = 0), nor on HalfCheetah, where it was level with
+# nu = 0 within a spread of +-800 to +-1200.
 Hopper-v5:
   <<: *mujoco-defaults
+  nu: 'auto'
+  interpolate_log_std: false
+  replay_trust_region: true
 
 Walker2d-v5:
   <<: *mujoco-defaults
