@@ -3,6 +3,7 @@ Train QProp (conservative, trust-region update) on Hopper-v5, evaluate it along 
 
     python examples/train_hopper.py                     # 200k steps, about 5 minutes on one core
     python examples/train_hopper.py --timesteps 1000000 --eta-mode standard
+    python examples/train_hopper.py --nu auto           # hyperparams/qprop.yml's Hopper-v5 setting (biased)
 
 Writes the model, its VecNormalize statistics, the evaluations and a PNG learning curve to --output.
 """
@@ -25,6 +26,13 @@ def main() -> None:
     parser.add_argument("--timesteps", type=int, default=200_000)
     parser.add_argument("--eta-mode", default="conservative", choices=["conservative", "aggressive", "standard", "none"])
     parser.add_argument("--policy-update", default="trpo", choices=["trpo", "adam"])
+    parser.add_argument(
+        "--nu",
+        type=lambda text: text if text == "auto" else float(text),
+        default=0.0,
+        help="weight of the critic's deterministic gradient on replay states (0: the paper's Q-Prop; 'auto': chosen "
+        "every iteration; any nu != 0 is biased, see docs/qprop.md)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-freq", type=int, default=10_000)
     parser.add_argument("--output", type=Path, default=Path("runs/hopper"))
@@ -35,6 +43,7 @@ def main() -> None:
 
     # The settings of hyperparams/qprop.yml for MuJoCo: the trust-region settings are rl-zoo3's tuned TRPO values,
     # and the critic's are the paper's (see docs/benchmarks/results.md for the comparison with the paper's batch of 1000).
+    # The estimator is the paper's (nu = 0) unless --nu is given; the YAML's Hopper-v5 entry uses --nu auto.
     env = VecNormalize(make_vec_env(args.env, n_envs=2, seed=args.seed), gamma=0.99)
     eval_env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed + 1000), training=False, norm_reward=False)
     model = QProp(
@@ -48,6 +57,11 @@ def main() -> None:
         learning_starts=5000,
         eta_mode=args.eta_mode,
         policy_update=args.policy_update,
+        # with nu != 0, as hyperparams/qprop.yml's Hopper-v5 entry: nu weighs the mean network only, and the step's
+        # KL is bounded on the replay states too (docs/benchmarks/auto_nu.md)
+        nu=args.nu,
+        interpolate_log_std=args.nu == 0,
+        replay_trust_region=args.nu != 0,
         seed=args.seed,
         verbose=1,
         tensorboard_log=str(args.output / "tb") if args.tensorboard else None,
