@@ -355,7 +355,7 @@ class CriticProcess:
                 raise self._exited()
         try:
             return self._connection.recv()
-        except EOFError as error:  # the critic process is gone, its end of the pipe closed
+        except (EOFError, ConnectionResetError) as error:  # the critic process is gone: its end closed, or reset mid-read
             raise self._exited() from error
 
     def _exited(self) -> RuntimeError:
@@ -441,7 +441,7 @@ def _next_message(connection: Connection) -> tuple[Any, ...] | None:
     """:return: the next message from the main process, or None once its end of the pipe is closed"""
     try:
         return connection.recv()
-    except EOFError:
+    except (EOFError, ConnectionResetError):
         return None
 
 
