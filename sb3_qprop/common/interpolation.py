@@ -128,8 +128,8 @@ def interpolation_weight(moments: GradientMoments, horizon: float, confidence: f
     """
     :param moments: the (averaged) moments of the two estimates
     :param horizon: H, the number of iterations over which noise averages out and bias adds up
-    :param confidence: z of the lower confidence bound on B (:func:`confident_moments`); 0 takes the
-        moments as they are
+    :param confidence: z of :func:`confident_moments`: a positive B counts only beyond z standard errors; 0 takes
+        the moments as they are
     :param resolution: points of the grid over [0, 1] on which cos_H(nu) is maximised
     :return: the nu in [0, 1] that maximises the expected cosine between H steps of g(nu) and the true gradient
     """
