@@ -158,7 +158,9 @@ def bench_env_steps(env_id: str, steps: int, rounds: int, n_steps: int, qf_updat
 
 
 VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
-ASYNC_ALGOS = ("trpo", "qprop", "qprop_async")
+ASYNC_ALGOS = ("trpo", "qprop", "qprop_async", "qprop_async_small")
+#: TRPO's network sizes (SB3's ActorCriticPolicy default for MLPs), for the ``qprop_async_small`` row
+TRPO_NET_ARCH = dict(pi=[64, 64], vf=[64, 64])
 
 
 def parse_config(config: str) -> tuple[str, int]:
@@ -170,19 +172,26 @@ def parse_config(config: str) -> tuple[str, int]:
 
 
 def make_async_algo(name: str, env_id: str, vec_env: str, n_envs: int, n_steps: int, args: argparse.Namespace):
-    """TRPO, QProp or QProp(async_critic=True) on ``n_envs`` envs in a ``vec_env``, ``n_steps`` per env."""
+    """
+    TRPO, QProp, QProp(async_critic=True) or the latter with TRPO's network sizes (``qprop_async_small``) on
+    ``n_envs`` envs in a ``vec_env``, ``n_steps`` per env. QProp takes TRPO's value-function minibatch size, as
+    hyperparams/qprop.yml does, so that both fit V_phi in the same number of steps.
+    """
     env = make_vec_env(env_id, n_envs=n_envs, seed=0, vec_env_cls=VEC_ENVS[vec_env])
+    batch_size = n_steps * n_envs // 8
     if name == "trpo":
-        return TRPO("MlpPolicy", env, n_steps=n_steps, batch_size=n_steps * n_envs // 8, seed=0)
+        return TRPO("MlpPolicy", env, n_steps=n_steps, batch_size=batch_size, seed=0)
     return QProp(
         "MlpPolicy",
         env,
         n_steps=n_steps,
+        batch_size=batch_size,
         learning_starts=n_steps * n_envs,
         qf_updates_ratio=args.qf_updates_ratio,
         qf_batch_size=args.qf_batch_size,
-        async_critic=name == "qprop_async",
+        async_critic=name.startswith("qprop_async"),
         async_critic_start_method=args.start_method,
+        policy_kwargs=dict(net_arch=TRPO_NET_ARCH) if name == "qprop_async_small" else None,
         seed=0,
     )
 
@@ -216,12 +225,18 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
         critic_seconds = [0.0]
         time_critic_training(models["qprop"], critic_seconds)
         rates: dict[str, list[float]] = {name: [] for name in ASYNC_ALGOS}
-        shares: dict[str, list[float]] = {"qprop_critic": [], "qprop_async_wait": [], "qprop_async_background": []}
+        shares: dict[str, list[float]] = {
+            "qprop_critic": [],
+            "qprop_async_wait": [],
+            "qprop_async_background": [],
+            "qprop_async_small_wait": [],
+            "qprop_async_small_background": [],
+        }
         async_stats = []
         for _ in range(args.rounds):
             for name, model in models.items():
                 critic_seconds[0] = 0.0
-                if name == "qprop_async":
+                if name.startswith("qprop_async"):
                     model._async_critic_stats.update(rounds=0, wait_seconds=0.0, round_seconds=0.0, startup_seconds=None)
                 start = time.perf_counter()
                 model.learn(args.env_steps, reset_num_timesteps=False)
@@ -229,14 +244,15 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
                 rates[name].append(args.env_steps / elapsed)
                 if name == "qprop":
                     shares["qprop_critic"].append(critic_seconds[0] / elapsed)
-                elif name == "qprop_async":
+                elif name.startswith("qprop_async"):
                     stats = dict(model._async_critic_stats)
-                    async_stats.append(stats)
-                    shares["qprop_async_wait"].append(stats["wait_seconds"] / elapsed)
-                    shares["qprop_async_background"].append(stats["round_seconds"] / elapsed)
+                    if name == "qprop_async":
+                        async_stats.append(stats)
+                    shares[f"{name}_wait"].append(stats["wait_seconds"] / elapsed)
+                    shares[f"{name}_background"].append(stats["round_seconds"] / elapsed)
         for model in models.values():
             model.get_env().close()
-        ratios = {name: [r / t for r, t in zip(rates[name], rates["trpo"], strict=True)] for name in ("qprop", "qprop_async")}
+        ratios = {name: [r / t for r, t in zip(rates[name], rates["trpo"], strict=True)] for name in ASYNC_ALGOS[1:]}
         results.append(
             {
                 "vec_env": vec_env,
@@ -268,7 +284,9 @@ def async_markdown(section: dict) -> list[str]:
         "",
         f"QProp with {section['qf_updates_ratio']} critic update per env step, minibatch {section['qf_batch_size']}; "
         f"critic process started with {section['start_method']!r}; {section['steps_per_round']} env steps per round "
-        "(one `learn()` call each).",
+        "(one `learn()` call each). QProp's value function takes TRPO's minibatch size (n_steps x n_envs / 8), as "
+        "in hyperparams/qprop.yml; its networks are its defaults (the paper's: policy 100-50-25, value 100-100) "
+        "except in the row with TRPO's (64-64).",
         "",
         "| vec env | algorithm | env steps/s | ratio to TRPO | per-round ratios | critic share of wall-clock |",
         "|---|---|---|---|---|---|",
@@ -281,12 +299,13 @@ def async_markdown(section: dict) -> list[str]:
             f"| {label} | QProp | {rates['qprop']:.0f} | {config['ratio_over_trpo']['qprop']:.2f} "
             f"| {_spread(ratios['qprop'])} | {100 * share['qprop_critic']:.0f}% (`_train_critic`) |"
         )
-        lines.append(
-            f"| {label} | QProp, `async_critic=True` | {rates['qprop_async']:.0f} "
-            f"| {config['ratio_over_trpo']['qprop_async']:.2f} | {_spread(ratios['qprop_async'])} "
-            f"| {100 * share['qprop_async_wait']:.0f}% waiting ({100 * share['qprop_async_background']:.0f}% in the "
-            "critic process) |"
-        )
+        for name, what in (("qprop_async", ""), ("qprop_async_small", ", TRPO's networks (64-64)")):
+            lines.append(
+                f"| {label} | QProp, `async_critic=True`{what} | {rates[name]:.0f} "
+                f"| {config['ratio_over_trpo'][name]:.2f} | {_spread(ratios[name])} "
+                f"| {100 * share[name + '_wait']:.0f}% waiting ({100 * share[name + '_background']:.0f}% in the "
+                "critic process) |"
+            )
     startup = ", ".join(f"{method} {seconds:.2f} s" for method, seconds in section["startup_seconds"].items())
     lines += ["", f"Start-up of the critic process until it is ready for a round: {startup}.", ""]
     return lines

@@ -53,7 +53,7 @@ def test_speed_benchmark_async_critic(tmp_path: Path) -> None:
     assert section["startup_seconds"]["fork"] > 0
     (config,) = section["configs"]
     assert (config["vec_env"], config["n_envs"]) == ("dummy", 1)
-    assert set(config["rates"]) == {"trpo", "qprop", "qprop_async"}
+    assert set(config["rates"]) == {"trpo", "qprop", "qprop_async", "qprop_async_small"}
     assert all(len(rates) == 2 and min(rates) > 0 for rates in config["rates"].values())
     per_round = sorted(config["ratio_over_trpo_per_round"]["qprop_async"])
     assert math.isclose(config["ratio_over_trpo"]["qprop_async"], (per_round[0] + per_round[1]) / 2)
