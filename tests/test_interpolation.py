@@ -1,17 +1,23 @@
 """The interpolated estimator g(nu) (Appendix C, Eq. 17; IPG) and the automatic choice of nu."""
 
+import copy
+
 import numpy as np
 import pandas as pd
 import pytest
 import torch as th
+from sb3_contrib.common.utils import flat_grad
+from stable_baselines3.common.distributions import kl_divergence
 from stable_baselines3.common.logger import configure
 
 from sb3_qprop import QProp
 from sb3_qprop.common.interpolation import (
     GradientMoments,
     RunningMean,
+    batched_conjugate_gradient,
     confident_moments,
     direction_cosine,
+    expected_direction_cosine,
     gradient_moments,
     interpolation_weight,
     mean_and_trace,
@@ -218,6 +224,8 @@ def test_auto_nu_on_the_bandit(interpolate_log_std):
         (dict(off_policy_batch_size=2.5), "off_policy_batch_size"),
         (dict(off_policy_window=0), "off_policy_window"),
         (dict(nu_horizon=0.0), "nu_horizon"),
+        (dict(nu_metric="natural"), "nu_metric"),
+        (dict(nu_metric="fisher", policy_update="adam"), "nu_metric='fisher'"),
     ],
 )
 def test_bad_interpolation_parameters(kwargs, message):
@@ -280,12 +288,48 @@ def test_cross_variance_is_the_error_of_b():
 
 
 def test_running_mean_variance_of_b():
-    """The averaged cross_var is the variance of the weighted mean: sum w_i^2 v_i / (sum w_i)^2."""
+    """The averaged cross_var and true_sq_var are variances of the weighted mean: sum w_i^2 v_i / (sum w_i)^2."""
     average = RunningMean(0.5)
-    average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0, cross_var=4.0))
-    second = average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0, cross_var=2.0))
+    average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0, cross_var=4.0, true_sq_var=8.0))
+    second = average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0, cross_var=2.0, true_sq_var=1.0))
     # weights 0.25 and 0.5 (sum 0.75)
     assert second.cross_var == pytest.approx((0.25**2 * 4.0 + 0.5**2 * 2.0) / 0.75**2)
+    assert second.true_sq_var == pytest.approx((0.25**2 * 8.0 + 0.5**2 * 1.0) / 0.75**2)
+
+
+@pytest.mark.parametrize("on_noise", [0.3, 3.0])
+def test_signal_variance_is_the_error_of_a(on_noise):
+    """
+    true_sq_var (the jackknife over the 8 segments) estimates the variance of A over draws of the batch, where the
+    batch's signal dominates (noise 0.3: tr S / |g*|^2 ~ 0.01) and where its noise does (noise 3: ~ 1.1), and where the
+    error of tr S is most of A's.
+    """
+    generator = th.Generator().manual_seed(6)
+    true_gradient, off_mean = th.randn(20, generator=generator), th.randn(20, generator=generator)
+    draws = [_moments(true_gradient, off_mean, on_noise, 0.5, seed=seed)[2] for seed in range(2000)]
+    empirical = np.var([moments.true_sq for moments in draws])
+    assert np.mean([moments.true_sq_var for moments in draws]) == pytest.approx(empirical, rel=0.15)
+
+
+def test_expected_cosine_over_the_error_of_a():
+    """
+    An A estimated at the Cauchy-Schwarz floor B^2 / C says that the critic is exactly aligned, and the point rule
+    jumps to nu = 1. With a standard error of A as large as A, the data also allow a true gradient twice as long,
+    for which the critic is at cos 0.7: the expected cosine picks an intermediate nu. With no error it is the point
+    rule.
+    """
+    moments = GradientMoments(true_sq=1.0, cross=1.0, off_sq=1.0, trace_on=5.0, trace_off=0.01, true_sq_var=0.0)
+    grid = th.linspace(0.0, 1.0, 1001, dtype=th.float64)
+    assert interpolation_weight(moments, horizon=10) > 0.99
+    # no error: the same cosine as the point rule (whose factor 1 / |g*| is 1 here), so the same nu
+    assert th.allclose(expected_direction_cosine(grid, moments, 10.0), direction_cosine(grid, moments, 10.0))
+    assert interpolation_weight(moments, horizon=10, signal_nodes=32) > 0.99
+    uncertain = moments._replace(true_sq_var=1.0)
+    nu = interpolation_weight(uncertain, horizon=10, signal_nodes=32)
+    assert 0.3 < nu < 0.9
+    # a critic whose evidence B is noise stays at nu = 0 however uncertain A is
+    no_evidence = uncertain._replace(cross=0.5, cross_var=1.0)
+    assert interpolation_weight(no_evidence, horizon=10, confidence=2.0, signal_nodes=32) == 0.0
 
 
 def test_confidence_bound_refuses_a_critic_without_evidence():
@@ -318,3 +362,59 @@ def test_cauchy_schwarz_floor():
     assert bounded.cross == pytest.approx(4.0 * (1 - 4.0 * 1.0 / 16.0))  # 4 standard errors: shrunk by 1 - 2^2 / 4^2
     assert bounded.true_sq == pytest.approx(3.0**2 / 2.0)
     assert confident_moments(moments._replace(cross_var=16.0), 2.0).true_sq == -1.0  # no evidence: A as it is
+
+
+def test_batched_conjugate_gradient():
+    """Each row is solved as by CG on its own: with as many iterations as dimensions, exactly (up to rounding)."""
+    generator = th.Generator().manual_seed(7)
+    basis = th.randn(6, 6, generator=generator, dtype=th.float64)
+    matrix = basis @ basis.T + 0.1 * th.eye(6, dtype=th.float64)
+    rhs = th.randn(3, 6, generator=generator, dtype=th.float64)
+    rhs[2] = 0.0  # a zero right-hand side stays at 0
+    solution = batched_conjugate_gradient(lambda vectors: vectors @ matrix.T, rhs, max_iter=12)
+    assert th.allclose(solution, th.linalg.solve(matrix, rhs.T).T, atol=1e-8)
+    assert th.count_nonzero(solution[2]) == 0
+
+
+def test_moments_in_a_metric():
+    """Moments in <a, b>_M = a^T M b are the Euclidean moments of the vectors mapped by M^(1/2)."""
+    generator = th.Generator().manual_seed(8)
+    basis = th.randn(20, 20, generator=generator, dtype=th.float64)
+    metric = basis @ basis.T / 20 + 0.1 * th.eye(20, dtype=th.float64)
+    root = th.linalg.cholesky(metric)  # M = L L^T: <a, b>_M = (L^T a) . (L^T b)
+    on = th.randn(8, 20, generator=generator, dtype=th.float64) + 1.0
+    off = th.randn(8, 20, generator=generator, dtype=th.float64)
+    _, _, in_metric = gradient_moments(on, off, on @ metric, off @ metric)
+    _, _, mapped = gradient_moments(on @ root, off @ root)
+    for name, value in in_metric._asdict().items():
+        assert value == pytest.approx(getattr(mapped, name), rel=1e-9, abs=1e-12), name
+    with pytest.raises(ValueError, match="both"):
+        gradient_moments(on, off, on @ metric, None)
+
+
+def test_fisher_matrix_product_is_the_trust_region_matrix():
+    """The batched product is the trust-region step's (F + damping) v, on the batch and the replay states, per row."""
+    model = _bandit_model(nu="auto", nu_metric="fisher", replay_trust_region=True).learn(2 * BATCH)
+    actor_params = [param for _, param in model.policy.actor_named_parameters()]
+    observations = th.randn(16, 2, generator=th.Generator().manual_seed(9))
+    replay_observations = observations + 1.0
+    with th.no_grad():
+        old = copy.copy(model.policy.get_distribution(observations))
+        old_replay = copy.copy(model.policy.get_distribution(replay_observations))
+    product = model._fisher_matrix_product(actor_params, observations, old, (replay_observations, old_replay))
+    vectors = th.randn(3, sum(param.numel() for param in actor_params), generator=th.Generator().manual_seed(10))
+    expected = []
+    for obs, distribution in ((observations, old), (replay_observations, old_replay)):
+        kl = kl_divergence(model.policy.get_distribution(obs), distribution).mean()
+        grad_kl = flat_grad(kl, actor_params, create_graph=True, retain_graph=True)
+        expected.append(th.stack([model.hessian_vector_product(actor_params, grad_kl, vector) for vector in vectors]))
+    # each hessian_vector_product adds the damping; the sum of the two Fishers is damped once
+    assert th.allclose(product(vectors), expected[0] + expected[1] - model.cg_damping * vectors, atol=1e-6)
+
+
+def test_auto_nu_in_the_fisher_metric():
+    """nu_metric="fisher" picks nu from the natural-gradient moments: the bandit's exact critic is still trusted."""
+    model = _fit_bandit_critic(reward_noise=10.0)
+    model.nu, model.interpolate_log_std, model.nu_metric = "auto", True, "fisher"
+    model.learn(10 * BATCH, reset_num_timesteps=False)
+    assert model._last_nu > 0.6

@@ -35,6 +35,7 @@ misaligned, and nu fell from 1 to 0.03 on the test bandit.) Cauchy-Schwarz (B^2 
 so a significant B is not paired with an A that says g* = 0.
 """
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -70,34 +71,118 @@ class GradientMoments(NamedTuple):
     trace_on: float  # tr S, the variance of g_on
     trace_off: float  # tr S_off, the variance of g_off
     cross_var: float = 0.0  # the variance of the estimate of B
+    true_sq_var: float = 0.0  # the variance of the estimate of A
 
 
-def gradient_moments(on_segments: th.Tensor, off_segments: th.Tensor) -> tuple[th.Tensor, th.Tensor, GradientMoments]:
+def gradient_moments(
+    on_segments: th.Tensor,
+    off_segments: th.Tensor,
+    on_dual: th.Tensor | None = None,
+    off_dual: th.Tensor | None = None,
+) -> tuple[th.Tensor, th.Tensor, GradientMoments]:
     """
     :param on_segments: g_on on each of K time segments of the batch, shape (K, P)
     :param off_segments: g_off on each of K groups of replay states, shape (K', P)
+    :param on_dual: M g_on for each segment, for the moments in the inner product <a, b>_M = a^T M b of a symmetric
+        positive definite M (for a trust-region step, the inverse Fisher: see :func:`batched_conjugate_gradient`);
+        None, with ``off_dual``: the Euclidean moments (M = I)
+    :param off_dual: M g_off for each replay group
     :return: g_on, g_off (the means) and their :class:`GradientMoments`
     """
-    g_on, trace_on = mean_and_trace(on_segments)
-    g_off, trace_off = mean_and_trace(off_segments)
+    if (on_dual is None) != (off_dual is None):
+        raise ValueError("gradient_moments needs both on_dual and off_dual, or neither")
+    on_dual = on_segments if on_dual is None else on_dual
+    off_dual = off_segments if off_dual is None else off_dual
+    g_on, trace_on = _mean_and_metric_trace(on_segments, on_dual)
+    g_off, trace_off = _mean_and_metric_trace(off_segments, off_dual)
+    dual_on, dual_off = on_dual.mean(dim=0), off_dual.mean(dim=0)
     # B = <g_on, g_off> is linear in each factor: its variance is that of <g_on, g_off> over the on-policy segments
     # with g_off fixed, plus that over the replay groups with g_on fixed (the product of the two noises is of
     # second order and left out)
-    cross_var = mean_and_trace((on_segments @ g_off)[:, None]).trace + mean_and_trace((off_segments @ g_on)[:, None]).trace
+    cross_var = mean_and_trace((on_segments @ dual_off)[:, None]).trace + mean_and_trace((off_segments @ dual_on)[:, None]).trace
     moments = GradientMoments(
-        true_sq=g_on.square().sum().item() - trace_on,
-        cross=(g_on @ g_off).item(),
-        off_sq=g_off.square().sum().item() - trace_off,
+        true_sq=(g_on @ dual_on).item() - trace_on,
+        cross=(g_on @ dual_off).item(),
+        off_sq=(g_off @ dual_off).item() - trace_off,
         trace_on=trace_on,
         trace_off=trace_off,
         cross_var=cross_var,
+        true_sq_var=_pair_mean_jackknife_var(on_segments, on_dual),
     )
     return g_on, g_off, moments
 
 
+def _mean_and_metric_trace(segments: th.Tensor, dual: th.Tensor) -> MeanAndTrace:
+    """:func:`mean_and_trace` with the trace in the inner product <a, b>_M, from the segments and their M-images"""
+    n_segments = segments.shape[0]
+    if n_segments < 2:
+        raise ValueError(f"mean_and_trace needs at least 2 segments, got {n_segments}")
+    mean = segments.mean(dim=0)
+    trace = ((segments - mean) * (dual - dual.mean(dim=0))).sum().item() / (n_segments * (n_segments - 1))
+    return MeanAndTrace(mean, trace)
+
+
+def _pair_mean_jackknife_var(segments: th.Tensor, dual: th.Tensor) -> float:
+    """
+    The jackknife variance of A = |g|^2 - tr S, which is the mean of <g_j, g_k> over the K (K - 1) ordered pairs of
+    distinct segments (a U-statistic). Where the batch is mostly noise (tr S >> A), the error of tr S, a sample
+    variance of K segments, dominates that of A; a delta method in g alone would miss it.
+
+    :param segments: K >= 3 segment estimates, shape (K, P)
+    :param dual: their images M g_k under the metric of the inner product (the segments themselves for Euclidean)
+    :return: the jackknife estimate of the variance of A (0 for K < 3)
+    """
+    n_segments = segments.shape[0]
+    if n_segments < 3:
+        return 0.0
+    gram = segments @ dual.T
+    gram = (gram + gram.T) / 2  # symmetric up to the accuracy of M (an inexact solve)
+    pair_sum = gram.sum() - gram.diagonal().sum()
+    # leaving segment k out removes its row and column: 2 sum_{j != k} <g_j, g_k>
+    leave_one_out = (pair_sum - 2 * (gram.sum(dim=1) - gram.diagonal())) / ((n_segments - 1) * (n_segments - 2))
+    return ((n_segments - 1) / n_segments * (leave_one_out - leave_one_out.mean()).square().sum()).item()
+
+
+def batched_conjugate_gradient(
+    matrix_product: Callable[[th.Tensor], th.Tensor], rhs: th.Tensor, max_iter: int, residual_tol: float = 1e-10
+) -> th.Tensor:
+    """
+    Conjugate gradient on several right-hand sides at once, each with its own step sizes (the rows of ``rhs``).
+
+    :param matrix_product: V -> V M^T for a symmetric positive definite M and a stack of vectors V, shape (R, P)
+    :param rhs: the right-hand sides b_r, shape (R, P)
+    :param max_iter: CG iterations (as the trust-region step's ``cg_max_steps``)
+    :param residual_tol: a row whose squared residual falls below this stops changing
+    :return: the approximate solutions x_r of M x_r = b_r, shape (R, P)
+    """
+    solution = th.zeros_like(rhs)
+    residual = rhs.clone()
+    direction = rhs.clone()
+    residual_sq = residual.square().sum(dim=1)
+    for _ in range(max_iter):
+        active = residual_sq > residual_tol
+        if not bool(active.any()):
+            break
+        product = matrix_product(direction)
+        curvature = (direction * product).sum(dim=1)
+        alpha = th.where(active, residual_sq / curvature.clamp_min(1e-30), th.zeros(()))
+        solution = solution + alpha[:, None] * direction
+        residual = residual - alpha[:, None] * product
+        new_residual_sq = residual.square().sum(dim=1)
+        beta = th.where(active, new_residual_sq / residual_sq.clamp_min(1e-30), th.zeros(()))
+        direction = residual + beta[:, None] * direction
+        residual_sq = new_residual_sq
+    return solution
+
+
 def direction_cosine(nu: th.Tensor, moments: GradientMoments, horizon: float) -> th.Tensor:
     """cos_H(nu) of the module docstring, up to the factor 1 / |g*| (the same for every nu)"""
-    true_sq, cross, off_sq = max(moments.true_sq, 0.0), moments.cross, max(moments.off_sq, 0.0)
+    return _direction_cosine(nu, th.tensor(max(moments.true_sq, 0.0), dtype=th.float64), moments, horizon)
+
+
+def _direction_cosine(nu: th.Tensor, true_sq: th.Tensor, moments: GradientMoments, horizon: float) -> th.Tensor:
+    """cos_H(nu) up to the factor 1 / |g*|, for A = ``true_sq`` (broadcast against ``nu``) and the rest of ``moments``"""
+    cross, off_sq = moments.cross, max(moments.off_sq, 0.0)
     numerator = (1 - nu) * true_sq + nu * cross
     second_moment = (
         (1 - nu) ** 2 * (true_sq + moments.trace_on / horizon)
@@ -105,6 +190,28 @@ def direction_cosine(nu: th.Tensor, moments: GradientMoments, horizon: float) ->
         + nu**2 * (off_sq + moments.trace_off / horizon)
     )
     return numerator / second_moment.clamp_min(1e-30).sqrt()
+
+
+def expected_direction_cosine(nu: th.Tensor, moments: GradientMoments, horizon: float, nodes: int = 32) -> th.Tensor:
+    """
+    cos_H(nu) averaged over the estimation error of A: A ~ N(A_hat, se(A)^2) (``true_sq_var``), each value floored
+    at B^2 / C (Cauchy-Schwarz, for B > 0) and at 0, by a fixed quadrature (``nodes`` standard normal quantiles at
+    the midpoints of as many bins of equal probability). Values of A at 0 (g* = 0, where no direction is better
+    than another) count as a cosine of 0.
+
+    The point estimate of A is noisy (about +-50% on MuJoCo batches), and cos_H is steep in A where A is small: at
+    an A estimated near B^2 / C the critic looks exactly aligned and the argmax jumps to nu = 1. Averaging over A's
+    error replaces that jump by the nu that is best on average over the values of A that the data leave open.
+
+    :param nu: the weights, shape (G,)
+    :return: the expected cosine for each weight, shape (G,) (the full cosine, with its factor 1 / |g*|)
+    """
+    probabilities = (th.arange(nodes, dtype=th.float64) + 0.5) / nodes
+    floor = moments.cross**2 / moments.off_sq if moments.cross > 0 and moments.off_sq > 0 else 0.0
+    true_sq = (moments.true_sq + np.sqrt(max(moments.true_sq_var, 0.0)) * th.special.ndtri(probabilities)).clamp_min(floor)
+    positive = true_sq > 0
+    cosine = _direction_cosine(nu[:, None], true_sq[None, :], moments, horizon) / true_sq.clamp_min(1e-30).sqrt()
+    return th.where(positive[None, :], cosine, th.zeros(())).mean(dim=1)
 
 
 def confident_moments(moments: GradientMoments, confidence: float) -> GradientMoments:
@@ -124,27 +231,43 @@ def confident_moments(moments: GradientMoments, confidence: float) -> GradientMo
     return moments._replace(true_sq=true_sq, cross=cross)
 
 
-def interpolation_weight(moments: GradientMoments, horizon: float, confidence: float = 0.0, resolution: int = 1001) -> float:
+def interpolation_weight(
+    moments: GradientMoments,
+    horizon: float,
+    confidence: float = 0.0,
+    resolution: int = 1001,
+    signal_nodes: int = 0,
+) -> float:
     """
     :param moments: the (averaged) moments of the two estimates
     :param horizon: H, the number of iterations over which noise averages out and bias adds up
     :param confidence: z of :func:`confident_moments`: a positive B counts only beyond z standard errors; 0 takes
         the moments as they are
     :param resolution: points of the grid over [0, 1] on which cos_H(nu) is maximised
+    :param signal_nodes: > 0: maximise cos_H(nu) averaged over the estimation error of A
+        (:func:`expected_direction_cosine`, with that many nodes); 0: cos_H(nu) at the point estimate of A
     :return: the nu in [0, 1] that maximises the expected cosine between H steps of g(nu) and the true gradient
     """
+    grid = th.linspace(0.0, 1.0, resolution, dtype=th.float64)
+    if signal_nodes > 0:
+        if confidence > 0:  # B shrunk by its noise; A's Cauchy-Schwarz floor is applied to each node
+            moments = moments._replace(cross=confident_moments(moments, confidence).cross)
+        return float(grid[expected_direction_cosine(grid, moments, horizon, signal_nodes).argmax()])
     if confidence > 0:
         moments = confident_moments(moments, confidence)
-    grid = th.linspace(0.0, 1.0, resolution, dtype=th.float64)
     return float(grid[direction_cosine(grid, moments, horizon).argmax()])
 
 
 class RunningMean:
     """
     Exponential moving average of :class:`GradientMoments` across iterations, with Adam's bias correction: the first
-    value is taken as it is, later ones enter with weight ``1 - decay``. ``cross_var``, the variance of the estimate
-    of B, is averaged as the variance of that weighted mean of independent estimates, sum w_i^2 v_i / (sum w_i)^2.
+    value is taken as it is, later ones enter with weight ``1 - decay``. The variances of the estimates of B and A
+    (``cross_var``, ``true_sq_var``) are averaged as the variances of those weighted means of independent estimates,
+    sum w_i^2 v_i / (sum w_i)^2.
     """
+
+    #: the fields that hold variances of estimates
+    VARIANCES = ("cross_var", "true_sq_var")
 
     def __init__(self, decay: float):
         if not 0 <= decay < 1:
@@ -152,12 +275,14 @@ class RunningMean:
         self.decay = decay
         self.average = np.zeros(len(GradientMoments._fields))
         self.weight = 0.0
-        self.square_weighted_var = 0.0
+        self.square_weighted_var = np.zeros(len(self.VARIANCES))
 
     def update(self, moments: GradientMoments) -> GradientMoments:
         """:return: the average including ``moments``"""
         self.average = self.decay * self.average + (1 - self.decay) * np.asarray(moments, dtype=np.float64)
         self.weight = self.decay * self.weight + (1 - self.decay)
-        self.square_weighted_var = self.decay**2 * self.square_weighted_var + (1 - self.decay) ** 2 * moments.cross_var
+        variances = np.array([getattr(moments, name) for name in self.VARIANCES])
+        self.square_weighted_var = self.decay**2 * self.square_weighted_var + (1 - self.decay) ** 2 * variances
         average = GradientMoments(*(float(value) for value in self.average / self.weight))
-        return average._replace(cross_var=self.square_weighted_var / self.weight**2)
+        variance = self.square_weighted_var / self.weight**2
+        return average._replace(**{name: float(value) for name, value in zip(self.VARIANCES, variance, strict=True)})

@@ -36,18 +36,26 @@ from sb3_qprop.common.control_variate import (
 from sb3_qprop.common.critic import critic_update  # noqa: F401 (imported from here before critic_training existed)
 from sb3_qprop.common.critic_training import CriticSettings, target_policy_noise, train_critic
 from sb3_qprop.common.fast_critic import copy_flat_into, fused_update_problem, supports_fused_update
-from sb3_qprop.common.interpolation import RunningMean, gradient_moments, interpolation_weight
+from sb3_qprop.common.interpolation import (
+    RunningMean,
+    batched_conjugate_gradient,
+    gradient_moments,
+    interpolation_weight,
+)
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
 SelfQProp = TypeVar("SelfQProp", bound="QProp")
 
 POLICY_UPDATES = ("trpo", "adam")
 ANALYTIC_SCALINGS = ("consistent", "original")
+NU_METRICS = ("euclidean", "fisher")
 #: nu="auto": time segments of the batch (and groups of replay states) for tr S, the decay of the averages, and the
 #: standard errors below which the critic's evidence B counts as 0 (:func:`~sb3_qprop.common.interpolation.confident_moments`)
 AUTO_NU_SEGMENTS = 8
 AUTO_NU_DECAY = 0.9
 AUTO_NU_CONFIDENCE = 2.0
+#: nodes of the quadrature over the estimation error of A (:func:`~sb3_qprop.common.interpolation.expected_direction_cosine`)
+AUTO_NU_SIGNAL_NODES = 32
 
 
 class QProp(OnPolicyAlgorithm):
@@ -130,6 +138,12 @@ class QProp(OnPolicyAlgorithm):
         (closer to the current policy); ``None``: the whole buffer
     :param nu_horizon: For ``nu="auto"``: the number of iterations over which the bias of the off-policy term is
         assumed to add up while the noise of the on-policy term averages out (H above); larger trusts the critic less
+    :param nu_metric: For ``nu="auto"``: the inner product in which the cosine between g(nu) and the true gradient is
+        measured. ``"euclidean"``: in parameter space. ``"fisher"`` (``policy_update="trpo"`` only): in the inverse
+        Fisher's, <a, b> = a^T F^-1 b with the F of the trust-region step (batch states, and replay states with
+        ``replay_trust_region``): the cosine of the natural-gradient steps F^-1 g(nu) that the policy takes, which
+        gain a surrogate improvement of <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of KL. It costs one CG solve
+        (``cg_max_steps``, batched) of the 2 ``AUTO_NU_SEGMENTS`` segment gradients per iteration
     :param interpolate_log_std: ``True`` (the estimator of Eq. 17 as written): nu also weighs the log-std's
         gradient, which the off-policy term lacks, so nu = 1 leaves sigma unchanged. ``False``: nu weighs the mean
         network's gradient only and the log-std keeps its on-policy gradient at full weight (the Fisher of a Gaussian
@@ -214,6 +228,7 @@ class QProp(OnPolicyAlgorithm):
         off_policy_batch_size: int = 4096,
         off_policy_window: int | None = None,
         nu_horizon: float = 10.0,
+        nu_metric: str = "euclidean",
         interpolate_log_std: bool = True,
         replay_trust_region: bool = False,
         fused_critic: bool = True,
@@ -261,6 +276,7 @@ class QProp(OnPolicyAlgorithm):
         self.off_policy_batch_size = off_policy_batch_size
         self.off_policy_window = off_policy_window
         self.nu_horizon = nu_horizon
+        self.nu_metric = nu_metric
         self.interpolate_log_std = interpolate_log_std
         self.replay_trust_region = replay_trust_region
         self.fused_critic = fused_critic
@@ -326,7 +342,12 @@ class QProp(OnPolicyAlgorithm):
 
     def _check_hyperparameters(self) -> None:
         """Raise a ValueError naming the first bad hyperparameter."""
-        choices = {"eta_mode": ETA_MODES, "policy_update": POLICY_UPDATES, "analytic_scaling": ANALYTIC_SCALINGS}
+        choices = {
+            "eta_mode": ETA_MODES,
+            "policy_update": POLICY_UPDATES,
+            "analytic_scaling": ANALYTIC_SCALINGS,
+            "nu_metric": NU_METRICS,
+        }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"Unknown {name} {getattr(self, name)!r}, expected one of {allowed}")
@@ -365,6 +386,11 @@ class QProp(OnPolicyAlgorithm):
             raise ValueError(f"line_search_shrinking_factor must be in (0, 1), got {self.line_search_shrinking_factor}")
         if not (self.nu == "auto" or _is_weight(self.nu)):
             raise ValueError(f"nu must be a float in [0, 1] or 'auto', got {self.nu!r}")
+        if self.nu_metric == "fisher" and self.policy_update != "trpo":
+            raise ValueError(
+                f"nu_metric='fisher' is the metric of the trust-region step, but policy_update={self.policy_update!r}: "
+                "use nu_metric='euclidean'"
+            )
         if not _is_count(self.off_policy_batch_size):
             raise ValueError(f"off_policy_batch_size must be an integer >= 1, got {self.off_policy_batch_size!r}")
         if not (self.off_policy_window is None or _is_count(self.off_policy_window)):
@@ -749,6 +775,7 @@ class QProp(OnPolicyAlgorithm):
         analytic_scale: float,
         replay_observations: th.Tensor,
         actor_params: list[nn.Parameter],
+        fisher: tuple[th.Tensor, Distribution, tuple[th.Tensor, Distribution] | None] | None = None,
     ) -> float:
         """
         The nu of this iteration: ``self.nu``, or for ``"auto"`` the nu that maximises the expected cosine of
@@ -757,6 +784,9 @@ class QProp(OnPolicyAlgorithm):
         many groups of the replay states, the moments averaged across iterations.
 
         Also logs the off-policy term's share of the gradient, |nu g_off| / (|(1 - nu) g_on| + |nu g_off|).
+
+        :param fisher: for ``nu_metric="fisher"``: (batch states, the old policy on them, the replay states and the old
+            policy on them or None), the states whose KL the trust-region step bounds
         """
         n_segments = AUTO_NU_SEGMENTS if self.nu == "auto" else 1
         # the coordinates that nu weighs: all of the actor's, or without the log-std (interpolate_log_std=False)
@@ -774,10 +804,19 @@ class QProp(OnPolicyAlgorithm):
                 eta[segment],
                 analytic_scale,
             )
-            on_policy.append(_flat_gradient(objective, actor_params)[weighed])
-            off_policy.append(_flat_gradient(self._off_policy_objective(replay_group, analytic_scale), actor_params)[weighed])
+            on_policy.append(_flat_gradient(objective, actor_params) * weighed)
+            off_policy.append(_flat_gradient(self._off_policy_objective(replay_group, analytic_scale), actor_params) * weighed)
         if self.nu == "auto":
-            g_on, g_off, moments = gradient_moments(th.stack(on_policy), th.stack(off_policy))
+            on_segments, off_segments = th.stack(on_policy), th.stack(off_policy)
+            on_dual = off_dual = None
+            if fisher is not None:
+                # F^-1 g for every segment, by CG on the Fisher of the trust-region step; the Fisher of a Gaussian
+                # policy is block-diagonal in (mu, log sigma), so F^-1 maps the mean network's coordinates to
+                # themselves and the masked-out log-std stays 0
+                product = self._fisher_matrix_product(actor_params, *fisher)
+                duals = batched_conjugate_gradient(product, th.cat([on_segments, off_segments]), self.cg_max_steps)
+                on_dual, off_dual = (duals * weighed).split([len(on_segments), len(off_segments)])
+            g_on, g_off, moments = gradient_moments(on_segments, off_segments, on_dual, off_dual)
             moments = self._nu_moments.update(moments)
             positive = moments.true_sq > 0 and moments.off_sq > 0
             cosine = moments.cross / np.sqrt(moments.true_sq * moments.off_sq) if positive else 0.0
@@ -785,12 +824,43 @@ class QProp(OnPolicyAlgorithm):
             self.logger.record("train/nu_noise_ratio", moments.trace_on / max(abs(moments.true_sq), 1e-30))
             # B in standard errors: the critic earns nu > 0 only above AUTO_NU_CONFIDENCE
             self.logger.record("train/nu_critic_evidence", moments.cross / max(np.sqrt(moments.cross_var), 1e-30))
-            nu = interpolation_weight(moments, self.nu_horizon, confidence=AUTO_NU_CONFIDENCE)
+            # A in standard errors: where it is small, nu is averaged over the values of A that the data leave open
+            self.logger.record("train/nu_signal_evidence", moments.true_sq / max(np.sqrt(moments.true_sq_var), 1e-30))
+            nu = interpolation_weight(
+                moments, self.nu_horizon, confidence=AUTO_NU_CONFIDENCE, signal_nodes=AUTO_NU_SIGNAL_NODES
+            )
         else:
             (g_on,), (g_off,), nu = on_policy, off_policy, float(self.nu)
         on_norm, off_norm = (1 - nu) * g_on.norm().item(), nu * g_off.norm().item()
         self.logger.record("train/off_policy_share", off_norm / (on_norm + off_norm) if on_norm + off_norm > 0 else 0.0)
         return nu
+
+    def _fisher_matrix_product(
+        self,
+        actor_params: list[nn.Parameter],
+        observations: th.Tensor,
+        old_distribution: Distribution,
+        replay: tuple[th.Tensor, Distribution] | None,
+    ) -> Callable[[th.Tensor], th.Tensor]:
+        """
+        :return: V -> V (F + cg_damping I) for a stack of vectors V (R, P), with F the Fisher (KL Hessian at theta_old)
+            on the batch states, plus that on the replay states where given: the matrix of the trust-region step,
+            whose products :meth:`hessian_vector_product` makes one vector at a time; here all R in one batched
+            backward pass
+        """
+        kls = [kl_divergence(self.policy.get_distribution(observations), old_distribution).mean()]
+        if replay is not None:
+            kls.append(kl_divergence(self.policy.get_distribution(replay[0]), replay[1]).mean())
+        grad_kls = [flat_grad(kl, actor_params, create_graph=True, retain_graph=True) for kl in kls]
+
+        def product(vectors: th.Tensor) -> th.Tensor:
+            total = self.cg_damping * vectors
+            for grad_kl in grad_kls:
+                grads = th.autograd.grad(grad_kl, actor_params, grad_outputs=vectors, retain_graph=True, is_grads_batched=True)
+                total = total + th.cat([grad.reshape(len(vectors), -1) for grad in grads], dim=1)
+            return total
+
+        return product
 
     def _trpo_step(
         self,
@@ -944,23 +1014,24 @@ class QProp(OnPolicyAlgorithm):
         eta, signal, scale, taylor_adv = self._policy_batch(observations, actions, advantages, eta_mode)
         actor_params = [param for _, param in self.policy.actor_named_parameters()]
         # the off-policy term (Eq. 17) once the critic is trained; nu = 0 draws nothing from the replay buffer
-        nu, replay_observations = 0.0, None
+        nu, replay_observations, old_replay_distribution = 0.0, None, None
         if self.nu != 0 and self._n_qf_updates > 0:
             replay_observations = self._replay_observations()
-            nu = self._interpolation_weight(rollout_data, signal, eta, scale, replay_observations, actor_params)
+        with th.no_grad():
+            old_distribution = copy.copy(self.policy.get_distribution(observations))
+            if replay_observations is not None:
+                old_replay_distribution = copy.copy(self.policy.get_distribution(replay_observations))
+        replay = None
+        if self.policy_update == "trpo" and self.replay_trust_region and replay_observations is not None:
+            replay = (replay_observations, old_replay_distribution)
+        if replay_observations is not None:
+            fisher = (observations, old_distribution, replay) if self.nu_metric == "fisher" else None
+            nu = self._interpolation_weight(rollout_data, signal, eta, scale, replay_observations, actor_params, fisher)
         self._last_nu = nu
         surrogate = partial(
             self._surrogate, observations, actions, rollout_data.old_log_prob, signal, eta, scale, nu, replay_observations
         )
-        with th.no_grad():
-            old_distribution = copy.copy(self.policy.get_distribution(observations))
-            old_replay_distribution = None
-            if replay_observations is not None:
-                old_replay_distribution = copy.copy(self.policy.get_distribution(replay_observations))
         if self.policy_update == "trpo":
-            replay = None
-            if self.replay_trust_region and replay_observations is not None:
-                replay = (replay_observations, old_replay_distribution)
             success, kl_div = self._trpo_step(actor_params, surrogate, old_distribution, replay)
             self.logger.record("train/is_line_search_success", float(success))
         else:
