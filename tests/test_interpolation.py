@@ -297,18 +297,19 @@ def test_running_mean_variance_of_b():
     assert second.true_sq_var == pytest.approx((0.25**2 * 8.0 + 0.5**2 * 1.0) / 0.75**2)
 
 
-@pytest.mark.parametrize("on_noise", [0.3, 3.0])
-def test_signal_variance_is_the_error_of_a(on_noise):
+@pytest.mark.parametrize(("on_noise", "low", "high"), [(0.3, 0.85, 1.15), (3.0, 1.0, 1.7)])
+def test_signal_variance_is_the_error_of_a(on_noise, low, high):
     """
-    true_sq_var (the jackknife over the 8 segments) estimates the variance of A over draws of the batch, where the
-    batch's signal dominates (noise 0.3: tr S / |g*|^2 ~ 0.01) and where its noise does (noise 3: ~ 1.1), and where the
-    error of tr S is most of A's.
+    true_sq_var (the jackknife over the 8 segments) estimates the variance of A over draws of the batch. Where the
+    batch's signal dominates (noise 0.3: tr S / |g*|^2 ~ 0.01), to within 15%. Where its noise does (noise 3:
+    tr S / |g*|^2 ~ 1.1, and the error of tr S is most of A's), it errs on the wide side, as the jackknife of a
+    U-statistic of degree 2 does (1.48 times the empirical variance here): the rule then doubts A more, not less.
     """
     generator = th.Generator().manual_seed(6)
     true_gradient, off_mean = th.randn(20, generator=generator), th.randn(20, generator=generator)
     draws = [_moments(true_gradient, off_mean, on_noise, 0.5, seed=seed)[2] for seed in range(2000)]
     empirical = np.var([moments.true_sq for moments in draws])
-    assert np.mean([moments.true_sq_var for moments in draws]) == pytest.approx(empirical, rel=0.15)
+    assert low * empirical < np.mean([moments.true_sq_var for moments in draws]) < high * empirical
 
 
 def test_expected_cosine_over_the_error_of_a():

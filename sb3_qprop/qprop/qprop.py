@@ -55,7 +55,9 @@ AUTO_NU_SEGMENTS = 8
 AUTO_NU_DECAY = 0.9
 AUTO_NU_CONFIDENCE = 2.0
 #: nodes of the quadrature over the estimation error of A (:func:`~sb3_qprop.common.interpolation.expected_direction_cosine`)
-AUTO_NU_SIGNAL_NODES = 32
+AUTO_NU_SIGNAL_NODES = 0
+#: nu_metric="fisher": states of each set (batch, replay) on which the metric's Fisher is estimated, evenly spaced
+AUTO_NU_FISHER_STATES = 1024
 
 
 class QProp(OnPolicyAlgorithm):
@@ -142,8 +144,9 @@ class QProp(OnPolicyAlgorithm):
         measured. ``"euclidean"``: in parameter space. ``"fisher"`` (``policy_update="trpo"`` only): in the inverse
         Fisher's, <a, b> = a^T F^-1 b with the F of the trust-region step (batch states, and replay states with
         ``replay_trust_region``): the cosine of the natural-gradient steps F^-1 g(nu) that the policy takes, which
-        gain a surrogate improvement of <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of KL. It costs one CG solve
-        (``cg_max_steps``, batched) of the 2 ``AUTO_NU_SEGMENTS`` segment gradients per iteration
+        gain a surrogate improvement of <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of KL. F is estimated on
+        ``AUTO_NU_FISHER_STATES`` evenly spaced states of each set; the cost is one batched CG solve
+        (``cg_max_steps``) of the 2 ``AUTO_NU_SEGMENTS`` segment gradients per iteration
     :param interpolate_log_std: ``True`` (the estimator of Eq. 17 as written): nu also weighs the log-std's
         gradient, which the off-policy term lacks, so nu = 1 leaves sigma unchanged. ``False``: nu weighs the mean
         network's gradient only and the log-std keeps its on-policy gradient at full weight (the Fisher of a Gaussian
@@ -813,7 +816,11 @@ class QProp(OnPolicyAlgorithm):
                 # F^-1 g for every segment, by CG on the Fisher of the trust-region step; the Fisher of a Gaussian
                 # policy is block-diagonal in (mu, log sigma), so F^-1 maps the mean network's coordinates to
                 # themselves and the masked-out log-std stays 0
-                product = self._fisher_matrix_product(actor_params, *fisher)
+                observations, old_distribution, replay = fisher
+                subsample = _evenly_spaced(len(observations), AUTO_NU_FISHER_STATES)
+                if replay is not None:
+                    replay = (replay[0][_evenly_spaced(len(replay[0]), AUTO_NU_FISHER_STATES)], replay[1])
+                product = self._fisher_matrix_product(actor_params, observations[subsample], old_distribution, replay)
                 duals = batched_conjugate_gradient(product, th.cat([on_segments, off_segments]), self.cg_max_steps)
                 on_dual, off_dual = (duals * weighed).split([len(on_segments), len(off_segments)])
             g_on, g_off, moments = gradient_moments(on_segments, off_segments, on_dual, off_dual)
@@ -843,22 +850,56 @@ class QProp(OnPolicyAlgorithm):
         replay: tuple[th.Tensor, Distribution] | None,
     ) -> Callable[[th.Tensor], th.Tensor]:
         """
-        :return: V -> V (F + cg_damping I) for a stack of vectors V (R, P), with F the Fisher (KL Hessian at theta_old)
-            on the batch states, plus that on the replay states where given: the matrix of the trust-region step,
-            whose products :meth:`hessian_vector_product` makes one vector at a time; here all R in one batched
-            backward pass
+        The matrix of the trust-region step for a stack of vectors: V -> V (F + cg_damping I), V of shape (R, P), with F
+        the Fisher (the KL Hessian at theta_old) on the batch states, plus that on the replay states where given.
+
+        For the diagonal Gaussian policy with a state-independent log-std, F is known in closed form. The step's KL is
+        SB3's ``kl_divergence(...).mean()``, the mean over states and action dimensions (d of them, as in
+        sb3-contrib's TRPO), so F is E_s[J(s)^T diag(sigma^-2) J(s)] / d on the mean network's parameters (J the
+        Jacobian of mu(s)), 2 I / d on the log-std, and 0 between the two. So the R products are one batched Jacobian-vector product (forward mode) and one batched
+        vector-Jacobian product per set of states, not R double-backward passes (:meth:`hessian_vector_product`,
+        which the step itself uses, measured 3x slower per vector when batched through autograd).
+
+        :param old_distribution: the policy on ``observations`` at theta_old; with ``replay``, the replay states and
+            the policy on them (the closed form needs only sigma, which is the same for every state)
         """
-        kls = [kl_divergence(self.policy.get_distribution(observations), old_distribution).mean()]
-        if replay is not None:
-            kls.append(kl_divergence(self.policy.get_distribution(replay[0]), replay[1]).mean())
-        grad_kls = [flat_grad(kl, actor_params, create_graph=True, retain_graph=True) for kl in kls]
+        del old_distribution  # the closed form: only sigma enters, and theta = theta_old here
+        mean_network = _MeanActions(self.policy)
+        names = [name for name, _ in self.policy.actor_named_parameters()]
+        is_mean = [param is not self.policy.log_std for param in actor_params]
+        mean_params = tuple(param.detach() for param, keep in zip(actor_params, is_mean, strict=True) if keep)
+        mean_names = [f"policy.{name}" for name, keep in zip(names, is_mean, strict=True) if keep]
+        sizes = [param.numel() for param in actor_params]
+        inverse_variance = th.exp(-2 * self.policy.log_std.detach())
+        action_dim = self.policy.log_std.numel()
+        state_sets = [observations] + ([] if replay is None else [replay[0]])
 
         def product(vectors: th.Tensor) -> th.Tensor:
-            total = self.cg_damping * vectors
-            for grad_kl in grad_kls:
-                grads = th.autograd.grad(grad_kl, actor_params, grad_outputs=vectors, retain_graph=True, is_grads_batched=True)
-                total = total + th.cat([grad.reshape(len(vectors), -1) for grad in grads], dim=1)
-            return total
+            pieces = vectors.split(sizes, dim=1)
+            tangents = tuple(
+                piece.reshape(len(vectors), *param.shape)
+                for piece, param, keep in zip(pieces, actor_params, is_mean, strict=True)
+                if keep
+            )
+            mean_product = [th.zeros_like(tangent) for tangent in tangents]
+            for states in state_sets:
+
+                def mean_actions(*params: th.Tensor, states: th.Tensor = states) -> th.Tensor:
+                    return th.func.functional_call(mean_network, dict(zip(mean_names, params, strict=True)), (states,))
+
+                jacobian_vectors = th.func.vmap(lambda *tangent: th.func.jvp(mean_actions, mean_params, tangent)[1])(
+                    *tangents
+                )  # (R, N, A)
+                _, vector_jacobian = th.func.vjp(mean_actions, *mean_params)
+                weighted = jacobian_vectors * inverse_variance / (len(states) * action_dim)
+                for total, term in zip(mean_product, th.func.vmap(vector_jacobian)(weighted), strict=True):
+                    total += term
+            mean_terms = iter(mean_product)
+            columns = [
+                next(mean_terms).reshape(len(vectors), -1) if keep else 2.0 * len(state_sets) / action_dim * piece
+                for piece, keep in zip(pieces, is_mean, strict=True)
+            ]
+            return th.cat(columns, dim=1) + self.cg_damping * vectors
 
         return product
 
@@ -1229,6 +1270,11 @@ def _flat_gradient(output: th.Tensor, params: list[nn.Parameter]) -> th.Tensor:
     return th.cat([gradient.flatten() for gradient in _gradients(output, params)])
 
 
+def _evenly_spaced(length: int, count: int) -> th.Tensor:
+    """:return: ``min(length, count)`` evenly spaced indices into ``range(length)``"""
+    return th.linspace(0, length - 1, min(length, count)).round().long()
+
+
 def _is_weight(value: Any) -> bool:
     """:return: whether ``value`` is a number in [0, 1] (not a bool; NaN is not)"""
     return not isinstance(value, bool) and isinstance(value, (int, float)) and 0 <= value <= 1
@@ -1256,3 +1302,14 @@ def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -
         )
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(f"QProp supports Box observation spaces only, got {observation_space}")
+
+
+class _MeanActions(nn.Module):
+    """mu_theta(s) of a policy as a module's forward pass, for ``torch.func.functional_call``"""
+
+    def __init__(self, policy: QPropPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return self.policy.mean_actions(observations)
