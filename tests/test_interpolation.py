@@ -17,7 +17,6 @@ from sb3_qprop.common.interpolation import (
     batched_conjugate_gradient,
     confident_moments,
     direction_cosine,
-    expected_direction_cosine,
     gradient_moments,
     interpolation_weight,
     mean_and_trace,
@@ -310,27 +309,6 @@ def test_signal_variance_is_the_error_of_a(on_noise, low, high):
     draws = [_moments(true_gradient, off_mean, on_noise, 0.5, seed=seed)[2] for seed in range(2000)]
     empirical = np.var([moments.true_sq for moments in draws])
     assert low * empirical < np.mean([moments.true_sq_var for moments in draws]) < high * empirical
-
-
-def test_expected_cosine_over_the_error_of_a():
-    """
-    An A estimated at the Cauchy-Schwarz floor B^2 / C says that the critic is exactly aligned, and the point rule
-    jumps to nu = 1. With a standard error of A as large as A, the data also allow a true gradient twice as long,
-    for which the critic is at cos 0.7: the expected cosine picks an intermediate nu. With no error it is the point
-    rule.
-    """
-    moments = GradientMoments(true_sq=1.0, cross=1.0, off_sq=1.0, trace_on=5.0, trace_off=0.01, true_sq_var=0.0)
-    grid = th.linspace(0.0, 1.0, 1001, dtype=th.float64)
-    assert interpolation_weight(moments, horizon=10) > 0.99
-    # no error: the same cosine as the point rule (whose factor 1 / |g*| is 1 here), so the same nu
-    assert th.allclose(expected_direction_cosine(grid, moments, 10.0), direction_cosine(grid, moments, 10.0))
-    assert interpolation_weight(moments, horizon=10, signal_nodes=32) > 0.99
-    uncertain = moments._replace(true_sq_var=1.0)
-    nu = interpolation_weight(uncertain, horizon=10, signal_nodes=32)
-    assert 0.3 < nu < 0.9
-    # a critic whose evidence B is noise stays at nu = 0 however uncertain A is
-    no_evidence = uncertain._replace(cross=0.5, cross_var=1.0)
-    assert interpolation_weight(no_evidence, horizon=10, confidence=2.0, signal_nodes=32) == 0.0
 
 
 def test_confidence_bound_refuses_a_critic_without_evidence():

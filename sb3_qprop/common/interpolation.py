@@ -99,7 +99,9 @@ def gradient_moments(
     # B = <g_on, g_off> is linear in each factor: its variance is that of <g_on, g_off> over the on-policy segments
     # with g_off fixed, plus that over the replay groups with g_on fixed (the product of the two noises is of
     # second order and left out)
-    cross_var = mean_and_trace((on_segments @ dual_off)[:, None]).trace + mean_and_trace((off_segments @ dual_on)[:, None]).trace
+    cross_var = (
+        mean_and_trace((on_segments @ dual_off)[:, None]).trace + mean_and_trace((off_segments @ dual_on)[:, None]).trace
+    )
     moments = GradientMoments(
         true_sq=(g_on @ dual_on).item() - trace_on,
         cross=(g_on @ dual_off).item(),
@@ -177,12 +179,7 @@ def batched_conjugate_gradient(
 
 def direction_cosine(nu: th.Tensor, moments: GradientMoments, horizon: float) -> th.Tensor:
     """cos_H(nu) of the module docstring, up to the factor 1 / |g*| (the same for every nu)"""
-    return _direction_cosine(nu, th.tensor(max(moments.true_sq, 0.0), dtype=th.float64), moments, horizon)
-
-
-def _direction_cosine(nu: th.Tensor, true_sq: th.Tensor, moments: GradientMoments, horizon: float) -> th.Tensor:
-    """cos_H(nu) up to the factor 1 / |g*|, for A = ``true_sq`` (broadcast against ``nu``) and the rest of ``moments``"""
-    cross, off_sq = moments.cross, max(moments.off_sq, 0.0)
+    true_sq, cross, off_sq = max(moments.true_sq, 0.0), moments.cross, max(moments.off_sq, 0.0)
     numerator = (1 - nu) * true_sq + nu * cross
     second_moment = (
         (1 - nu) ** 2 * (true_sq + moments.trace_on / horizon)
@@ -190,28 +187,6 @@ def _direction_cosine(nu: th.Tensor, true_sq: th.Tensor, moments: GradientMoment
         + nu**2 * (off_sq + moments.trace_off / horizon)
     )
     return numerator / second_moment.clamp_min(1e-30).sqrt()
-
-
-def expected_direction_cosine(nu: th.Tensor, moments: GradientMoments, horizon: float, nodes: int = 32) -> th.Tensor:
-    """
-    cos_H(nu) averaged over the estimation error of A: A ~ N(A_hat, se(A)^2) (``true_sq_var``), each value floored
-    at B^2 / C (Cauchy-Schwarz, for B > 0) and at 0, by a fixed quadrature (``nodes`` standard normal quantiles at
-    the midpoints of as many bins of equal probability). Values of A at 0 (g* = 0, where no direction is better
-    than another) count as a cosine of 0.
-
-    The point estimate of A is noisy (about +-50% on MuJoCo batches), and cos_H is steep in A where A is small: at
-    an A estimated near B^2 / C the critic looks exactly aligned and the argmax jumps to nu = 1. Averaging over A's
-    error replaces that jump by the nu that is best on average over the values of A that the data leave open.
-
-    :param nu: the weights, shape (G,)
-    :return: the expected cosine for each weight, shape (G,) (the full cosine, with its factor 1 / |g*|)
-    """
-    probabilities = (th.arange(nodes, dtype=th.float64) + 0.5) / nodes
-    floor = moments.cross**2 / moments.off_sq if moments.cross > 0 and moments.off_sq > 0 else 0.0
-    true_sq = (moments.true_sq + np.sqrt(max(moments.true_sq_var, 0.0)) * th.special.ndtri(probabilities)).clamp_min(floor)
-    positive = true_sq > 0
-    cosine = _direction_cosine(nu[:, None], true_sq[None, :], moments, horizon) / true_sq.clamp_min(1e-30).sqrt()
-    return th.where(positive[None, :], cosine, th.zeros(())).mean(dim=1)
 
 
 def confident_moments(moments: GradientMoments, confidence: float) -> GradientMoments:
@@ -231,30 +206,18 @@ def confident_moments(moments: GradientMoments, confidence: float) -> GradientMo
     return moments._replace(true_sq=true_sq, cross=cross)
 
 
-def interpolation_weight(
-    moments: GradientMoments,
-    horizon: float,
-    confidence: float = 0.0,
-    resolution: int = 1001,
-    signal_nodes: int = 0,
-) -> float:
+def interpolation_weight(moments: GradientMoments, horizon: float, confidence: float = 0.0, resolution: int = 1001) -> float:
     """
     :param moments: the (averaged) moments of the two estimates
     :param horizon: H, the number of iterations over which noise averages out and bias adds up
     :param confidence: z of :func:`confident_moments`: a positive B counts only beyond z standard errors; 0 takes
         the moments as they are
     :param resolution: points of the grid over [0, 1] on which cos_H(nu) is maximised
-    :param signal_nodes: > 0: maximise cos_H(nu) averaged over the estimation error of A
-        (:func:`expected_direction_cosine`, with that many nodes); 0: cos_H(nu) at the point estimate of A
     :return: the nu in [0, 1] that maximises the expected cosine between H steps of g(nu) and the true gradient
     """
-    grid = th.linspace(0.0, 1.0, resolution, dtype=th.float64)
-    if signal_nodes > 0:
-        if confidence > 0:  # B shrunk by its noise; A's Cauchy-Schwarz floor is applied to each node
-            moments = moments._replace(cross=confident_moments(moments, confidence).cross)
-        return float(grid[expected_direction_cosine(grid, moments, horizon, signal_nodes).argmax()])
     if confidence > 0:
         moments = confident_moments(moments, confidence)
+    grid = th.linspace(0.0, 1.0, resolution, dtype=th.float64)
     return float(grid[direction_cosine(grid, moments, horizon).argmax()])
 
 

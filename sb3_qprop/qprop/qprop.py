@@ -54,8 +54,6 @@ NU_METRICS = ("euclidean", "fisher")
 AUTO_NU_SEGMENTS = 8
 AUTO_NU_DECAY = 0.9
 AUTO_NU_CONFIDENCE = 2.0
-#: nodes of the quadrature over the estimation error of A (:func:`~sb3_qprop.common.interpolation.expected_direction_cosine`)
-AUTO_NU_SIGNAL_NODES = 0
 #: nu_metric="fisher": states of each set (batch, replay) on which the metric's Fisher is estimated, evenly spaced
 AUTO_NU_FISHER_STATES = 1024
 
@@ -831,11 +829,9 @@ class QProp(OnPolicyAlgorithm):
             self.logger.record("train/nu_noise_ratio", moments.trace_on / max(abs(moments.true_sq), 1e-30))
             # B in standard errors: the critic earns nu > 0 only above AUTO_NU_CONFIDENCE
             self.logger.record("train/nu_critic_evidence", moments.cross / max(np.sqrt(moments.cross_var), 1e-30))
-            # A in standard errors: where it is small, nu is averaged over the values of A that the data leave open
+            # A, the batch gradient's signal, in standard errors (a diagnostic; the rule takes A as it is)
             self.logger.record("train/nu_signal_evidence", moments.true_sq / max(np.sqrt(moments.true_sq_var), 1e-30))
-            nu = interpolation_weight(
-                moments, self.nu_horizon, confidence=AUTO_NU_CONFIDENCE, signal_nodes=AUTO_NU_SIGNAL_NODES
-            )
+            nu = interpolation_weight(moments, self.nu_horizon, confidence=AUTO_NU_CONFIDENCE)
         else:
             (g_on,), (g_off,), nu = on_policy, off_policy, float(self.nu)
         on_norm, off_norm = (1 - nu) * g_on.norm().item(), nu * g_off.norm().item()
@@ -856,9 +852,10 @@ class QProp(OnPolicyAlgorithm):
         For the diagonal Gaussian policy with a state-independent log-std, F is known in closed form. The step's KL is
         SB3's ``kl_divergence(...).mean()``, the mean over states and action dimensions (d of them, as in
         sb3-contrib's TRPO), so F is E_s[J(s)^T diag(sigma^-2) J(s)] / d on the mean network's parameters (J the
-        Jacobian of mu(s)), 2 I / d on the log-std, and 0 between the two. So the R products are one batched Jacobian-vector product (forward mode) and one batched
-        vector-Jacobian product per set of states, not R double-backward passes (:meth:`hessian_vector_product`,
-        which the step itself uses, measured 3x slower per vector when batched through autograd).
+        Jacobian of mu(s)), 2 I / d on the log-std, and 0 between the two. So the R products are one batched
+        Jacobian-vector product (forward mode) and one batched vector-Jacobian product per set of states. The
+        double-backward product of :meth:`hessian_vector_product` (which the step itself uses), batched through
+        ``autograd.grad(is_grads_batched=True)``, took 1.8 times as long (16 vectors, 6144 Walker2d states).
 
         :param old_distribution: the policy on ``observations`` at theta_old; with ``replay``, the replay states and
             the policy on them (the closed form needs only sigma, which is the same for every state)
