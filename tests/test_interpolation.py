@@ -195,7 +195,7 @@ def test_auto_nu_on_the_bandit(interpolate_log_std):
     action_gradient = th.autograd.grad(model.policy.qf(obs, mean).sum(), mean)[0]
     true_action_gradient = -2 * (mean.detach() - th.tensor([3.0, -2.0]))
     assert th.nn.functional.cosine_similarity(action_gradient, true_action_gradient).item() > 0.9
-    model.nu, model.interpolate_log_std = "auto", interpolate_log_std
+    model.nu, model.interpolate_log_std, model.nu_metric = "auto", interpolate_log_std, "euclidean"
     model.learn(10 * BATCH, reset_num_timesteps=False)
     # On the mean network alone the batch is far less noisy: over the horizon of 10 iterations its noise is about a
     # twentieth of |g*|^2, so the rule has little to gain from the critic (and its evidence B is shrunk by its noise
@@ -392,8 +392,19 @@ def test_fisher_matrix_product_is_the_trust_region_matrix():
 
 
 def test_auto_nu_in_the_fisher_metric():
-    """nu_metric="fisher" picks nu from the natural-gradient moments: the bandit's exact critic is still trusted."""
+    """
+    nu_metric="fisher" (the default with the trust-region step) picks nu from the natural-gradient moments: on the
+    bandit of test_auto_nu_on_the_bandit the nearly exact critic is still trusted, and a random one is not.
+    """
     model = _fit_bandit_critic(reward_noise=10.0)
-    model.nu, model.interpolate_log_std, model.nu_metric = "auto", True, "fisher"
+    model.nu, model.interpolate_log_std = "auto", True
+    assert model.nu_metric is None and model._nu_metric() == "fisher"
     model.learn(10 * BATCH, reset_num_timesteps=False)
     assert model._last_nu > 0.6
+    model.qf_updates_ratio = 0.0
+    model._nu_moments = RunningMean(0.9)
+    with th.no_grad():
+        for param in model.policy.qf.parameters():
+            param.copy_(3.0 * th.randn_like(param))
+    model.learn(10 * BATCH, reset_num_timesteps=False)
+    assert model._last_nu < 0.05

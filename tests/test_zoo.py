@@ -212,6 +212,7 @@ def test_sampler_covers_the_paper_sweep(monkeypatch):
         "eta_mode": ("conservative", "aggressive", "standard"),
         "critic": ("paper", "td3"),
         "nu": ("0.0", "0.2", "0.5", "1.0", "auto"),
+        "nu_metric": ("fisher", "euclidean"),  # for nu="auto"
     }
     for trial in study.trials:
         QProp("MlpPolicy", ENV, **sample_qprop_params(optuna.trial.FixedTrial(trial.params), 1, 1, {}))

@@ -33,6 +33,15 @@ standard errors and nearly in full far above them. se(B)^2 is estimated from the
 lower bound B - z se(B) was tried first: with C kept, it made even a critic 4 to 10 standard errors strong look
 misaligned, and nu fell from 1 to 0.03 on the test bandit.) Cauchy-Schwarz (B^2 <= A C) then floors A at B^2 / C,
 so a significant B is not paired with an A that says g* = 0.
+
+The metric. A trust-region step does not follow g(nu) but the natural gradient F^-1 g(nu), scaled to the KL bound,
+and it improves the surrogate by <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of KL. So for such a step the cosine
+that matters is the one in the inner product <a, b> = a^T F^-1 b, and all of A, B, C, tr S and tr S_off can be
+taken in it (:func:`gradient_moments` with ``on_dual`` and ``off_dual``, the segments mapped by F^-1 with
+:func:`batched_conjugate_gradient`). It matters in practice: on Walker2d-v5 the Euclidean cosine of the critic's
+gradient with g* was estimated at 0.2 to 0.6, the Fisher one at 0.1 to 0.2, and trusting the critic by the
+Euclidean one cost half the learning curve (docs/benchmarks/auto_nu.md). A, the batch gradient's signal, is also
+given a standard error (:attr:`GradientMoments.true_sq_var`, a jackknife over the segments), as a diagnostic.
 """
 
 from collections.abc import Callable

@@ -139,11 +139,12 @@ class QProp(OnPolicyAlgorithm):
     :param nu_horizon: For ``nu="auto"``: the number of iterations over which the bias of the off-policy term is
         assumed to add up while the noise of the on-policy term averages out (H above); larger trusts the critic less
     :param nu_metric: For ``nu="auto"``: the inner product in which the cosine between g(nu) and the true gradient is
-        measured. ``"euclidean"``: in parameter space. ``"fisher"`` (``policy_update="trpo"`` only): in the inverse
-        Fisher's, <a, b> = a^T F^-1 b with the F of the trust-region step (batch states, and replay states with
-        ``replay_trust_region``): the cosine of the natural-gradient steps F^-1 g(nu) that the policy takes, which
-        gain a surrogate improvement of <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of KL. F is estimated on
-        ``AUTO_NU_FISHER_STATES`` evenly spaced states of each set; the cost is one batched CG solve
+        measured; ``None`` (default): the policy step's own, ``"fisher"`` with ``policy_update="trpo"`` and
+        ``"euclidean"`` with ``"adam"``. ``"euclidean"``: in parameter space. ``"fisher"`` (``policy_update="trpo"``
+        only): in the inverse Fisher's, <a, b> = a^T F^-1 b with the F of the trust-region step (batch states, and
+        replay states with ``replay_trust_region``): the cosine of the natural-gradient steps F^-1 g(nu) that the
+        policy takes, which gain a surrogate improvement of <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of KL. F is
+        estimated on ``AUTO_NU_FISHER_STATES`` evenly spaced states of each set; the cost is one batched CG solve
         (``cg_max_steps``) of the 2 ``AUTO_NU_SEGMENTS`` segment gradients per iteration
     :param interpolate_log_std: ``True`` (the estimator of Eq. 17 as written): nu also weighs the log-std's
         gradient, which the off-policy term lacks, so nu = 1 leaves sigma unchanged. ``False``: nu weighs the mean
@@ -229,7 +230,7 @@ class QProp(OnPolicyAlgorithm):
         off_policy_batch_size: int = 4096,
         off_policy_window: int | None = None,
         nu_horizon: float = 10.0,
-        nu_metric: str = "euclidean",
+        nu_metric: str | None = None,
         interpolate_log_std: bool = True,
         replay_trust_region: bool = False,
         fused_critic: bool = True,
@@ -347,7 +348,7 @@ class QProp(OnPolicyAlgorithm):
             "eta_mode": ETA_MODES,
             "policy_update": POLICY_UPDATES,
             "analytic_scaling": ANALYTIC_SCALINGS,
-            "nu_metric": NU_METRICS,
+            "nu_metric": (None, *NU_METRICS),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -838,6 +839,12 @@ class QProp(OnPolicyAlgorithm):
         self.logger.record("train/off_policy_share", off_norm / (on_norm + off_norm) if on_norm + off_norm > 0 else 0.0)
         return nu
 
+    def _nu_metric(self) -> str:
+        """:return: the metric of nu="auto" (``nu_metric``, or for ``None`` that of the policy step)"""
+        if self.nu_metric is not None:
+            return self.nu_metric
+        return "fisher" if self.policy_update == "trpo" else "euclidean"
+
     def _fisher_matrix_product(
         self,
         actor_params: list[nn.Parameter],
@@ -1063,7 +1070,7 @@ class QProp(OnPolicyAlgorithm):
         if self.policy_update == "trpo" and self.replay_trust_region and replay_observations is not None:
             replay = (replay_observations, old_replay_distribution)
         if replay_observations is not None:
-            fisher = (observations, old_distribution, replay) if self.nu_metric == "fisher" else None
+            fisher = (observations, old_distribution, replay) if self._nu_metric() == "fisher" else None
             nu = self._interpolation_weight(rollout_data, signal, eta, scale, replay_observations, actor_params, fisher)
         self._last_nu = nu
         surrogate = partial(

@@ -49,7 +49,8 @@ def sample_qprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, additi
     batch size ``n_steps`` in {1000, 5000, 25000} (see :func:`n_steps_choices`), KL step ``target_kl``
     in {0.1, 0.01, 0.001}, critic steps per environment step ``qf_updates_ratio`` in {0.1, 0.5, 1.0} and the
     control variate ``eta_mode``; beyond the paper, the critic (:data:`CRITIC_PRESETS`; the paper's critic also
-    samples ``qf_learning_rate`` in {1e-3, 1e-4}) and the weight ``nu`` of the off-policy term (:data:`NU_CHOICES`).
+    samples ``qf_learning_rate`` in {1e-3, 1e-4}) and the weight ``nu`` of the off-policy term (:data:`NU_CHOICES`;
+    for ``"auto"`` also its ``nu_metric``).
 
     The other hyperparameters come from the YAML entry (and ``--hyperparams``). ``n_steps`` is per
     environment: with ``n_envs > 1`` the batch is ``n_steps * n_envs``.
@@ -70,6 +71,8 @@ def sample_qprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, additi
     }
     if params["critic"] == "paper":
         params["qf_learning_rate"] = trial.suggest_categorical("qf_learning_rate", [1e-3, 1e-4])
+    if params["nu"] == "auto":
+        params["nu_metric"] = trial.suggest_categorical("nu_metric", ["fisher", "euclidean"])
     return convert_qprop_params(params)
 
 
