@@ -1,15 +1,20 @@
 """The interpolated estimator g(nu) (Appendix C, Eq. 17; IPG) and the automatic choice of nu."""
 
+import copy
+
 import numpy as np
 import pandas as pd
 import pytest
 import torch as th
+from sb3_contrib.common.utils import flat_grad
+from stable_baselines3.common.distributions import kl_divergence
 from stable_baselines3.common.logger import configure
 
 from sb3_qprop import QProp
 from sb3_qprop.common.interpolation import (
     GradientMoments,
     RunningMean,
+    batched_conjugate_gradient,
     confident_moments,
     direction_cosine,
     gradient_moments,
@@ -190,7 +195,7 @@ def test_auto_nu_on_the_bandit(interpolate_log_std):
     action_gradient = th.autograd.grad(model.policy.qf(obs, mean).sum(), mean)[0]
     true_action_gradient = -2 * (mean.detach() - th.tensor([3.0, -2.0]))
     assert th.nn.functional.cosine_similarity(action_gradient, true_action_gradient).item() > 0.9
-    model.nu, model.interpolate_log_std = "auto", interpolate_log_std
+    model.nu, model.interpolate_log_std, model.nu_metric = "auto", interpolate_log_std, "euclidean"
     model.learn(10 * BATCH, reset_num_timesteps=False)
     # On the mean network alone the batch is far less noisy: over the horizon of 10 iterations its noise is about a
     # twentieth of |g*|^2, so the rule has little to gain from the critic (and its evidence B is shrunk by its noise
@@ -218,6 +223,8 @@ def test_auto_nu_on_the_bandit(interpolate_log_std):
         (dict(off_policy_batch_size=2.5), "off_policy_batch_size"),
         (dict(off_policy_window=0), "off_policy_window"),
         (dict(nu_horizon=0.0), "nu_horizon"),
+        (dict(nu_metric="natural"), "nu_metric"),
+        (dict(nu_metric="fisher", policy_update="adam"), "nu_metric='fisher'"),
     ],
 )
 def test_bad_interpolation_parameters(kwargs, message):
@@ -280,12 +287,28 @@ def test_cross_variance_is_the_error_of_b():
 
 
 def test_running_mean_variance_of_b():
-    """The averaged cross_var is the variance of the weighted mean: sum w_i^2 v_i / (sum w_i)^2."""
+    """The averaged cross_var and true_sq_var are variances of the weighted mean: sum w_i^2 v_i / (sum w_i)^2."""
     average = RunningMean(0.5)
-    average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0, cross_var=4.0))
-    second = average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0, cross_var=2.0))
+    average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0, cross_var=4.0, true_sq_var=8.0))
+    second = average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0, cross_var=2.0, true_sq_var=1.0))
     # weights 0.25 and 0.5 (sum 0.75)
     assert second.cross_var == pytest.approx((0.25**2 * 4.0 + 0.5**2 * 2.0) / 0.75**2)
+    assert second.true_sq_var == pytest.approx((0.25**2 * 8.0 + 0.5**2 * 1.0) / 0.75**2)
+
+
+@pytest.mark.parametrize(("on_noise", "low", "high"), [(0.3, 0.85, 1.15), (3.0, 1.0, 1.7)])
+def test_signal_variance_is_the_error_of_a(on_noise, low, high):
+    """
+    true_sq_var (the jackknife over the 8 segments) estimates the variance of A over draws of the batch. Where the
+    batch's signal dominates (noise 0.3: tr S / |g*|^2 ~ 0.01), to within 15%. Where its noise does (noise 3:
+    tr S / |g*|^2 ~ 1.1, and the error of tr S is most of A's), it errs on the wide side, as the jackknife of a
+    U-statistic of degree 2 does (1.48 times the empirical variance here): the rule then doubts A more, not less.
+    """
+    generator = th.Generator().manual_seed(6)
+    true_gradient, off_mean = th.randn(20, generator=generator), th.randn(20, generator=generator)
+    draws = [_moments(true_gradient, off_mean, on_noise, 0.5, seed=seed)[2] for seed in range(2000)]
+    empirical = np.var([moments.true_sq for moments in draws])
+    assert low * empirical < np.mean([moments.true_sq_var for moments in draws]) < high * empirical
 
 
 def test_confidence_bound_refuses_a_critic_without_evidence():
@@ -318,3 +341,70 @@ def test_cauchy_schwarz_floor():
     assert bounded.cross == pytest.approx(4.0 * (1 - 4.0 * 1.0 / 16.0))  # 4 standard errors: shrunk by 1 - 2^2 / 4^2
     assert bounded.true_sq == pytest.approx(3.0**2 / 2.0)
     assert confident_moments(moments._replace(cross_var=16.0), 2.0).true_sq == -1.0  # no evidence: A as it is
+
+
+def test_batched_conjugate_gradient():
+    """Each row is solved as by CG on its own: with as many iterations as dimensions, exactly (up to rounding)."""
+    generator = th.Generator().manual_seed(7)
+    basis = th.randn(6, 6, generator=generator, dtype=th.float64)
+    matrix = basis @ basis.T + 0.1 * th.eye(6, dtype=th.float64)
+    rhs = th.randn(3, 6, generator=generator, dtype=th.float64)
+    rhs[2] = 0.0  # a zero right-hand side stays at 0
+    solution = batched_conjugate_gradient(lambda vectors: vectors @ matrix.T, rhs, max_iter=12)
+    assert th.allclose(solution, th.linalg.solve(matrix, rhs.T).T, atol=1e-8)
+    assert th.count_nonzero(solution[2]) == 0
+
+
+def test_moments_in_a_metric():
+    """Moments in <a, b>_M = a^T M b are the Euclidean moments of the vectors mapped by M^(1/2)."""
+    generator = th.Generator().manual_seed(8)
+    basis = th.randn(20, 20, generator=generator, dtype=th.float64)
+    metric = basis @ basis.T / 20 + 0.1 * th.eye(20, dtype=th.float64)
+    root = th.linalg.cholesky(metric)  # M = L L^T: <a, b>_M = (L^T a) . (L^T b)
+    on = th.randn(8, 20, generator=generator, dtype=th.float64) + 1.0
+    off = th.randn(8, 20, generator=generator, dtype=th.float64)
+    _, _, in_metric = gradient_moments(on, off, on @ metric, off @ metric)
+    _, _, mapped = gradient_moments(on @ root, off @ root)
+    for name, value in in_metric._asdict().items():
+        assert value == pytest.approx(getattr(mapped, name), rel=1e-9, abs=1e-12), name
+    with pytest.raises(ValueError, match="both"):
+        gradient_moments(on, off, on @ metric, None)
+
+
+def test_fisher_matrix_product_is_the_trust_region_matrix():
+    """The batched product is the trust-region step's (F + damping) v, on the batch and the replay states, per row."""
+    model = _bandit_model(nu="auto", nu_metric="fisher", replay_trust_region=True).learn(2 * BATCH)
+    actor_params = [param for _, param in model.policy.actor_named_parameters()]
+    observations = th.randn(16, 2, generator=th.Generator().manual_seed(9))
+    replay_observations = observations + 1.0
+    with th.no_grad():
+        old = copy.copy(model.policy.get_distribution(observations))
+        old_replay = copy.copy(model.policy.get_distribution(replay_observations))
+    product = model._fisher_matrix_product(actor_params, observations, old, (replay_observations, old_replay))
+    vectors = th.randn(3, sum(param.numel() for param in actor_params), generator=th.Generator().manual_seed(10))
+    expected = []
+    for obs, distribution in ((observations, old), (replay_observations, old_replay)):
+        kl = kl_divergence(model.policy.get_distribution(obs), distribution).mean()
+        grad_kl = flat_grad(kl, actor_params, create_graph=True, retain_graph=True)
+        expected.append(th.stack([model.hessian_vector_product(actor_params, grad_kl, vector) for vector in vectors]))
+    # each hessian_vector_product adds the damping; the sum of the two Fishers is damped once
+    assert th.allclose(product(vectors), expected[0] + expected[1] - model.cg_damping * vectors, atol=1e-6)
+
+
+def test_auto_nu_in_the_fisher_metric():
+    """
+    nu_metric="fisher" (the default with the trust-region step) picks nu from the natural-gradient moments: on the
+    bandit of test_auto_nu_on_the_bandit the nearly exact critic is still trusted, and a random one is not.
+    """
+    model = _fit_bandit_critic(reward_noise=10.0)
+    model.nu, model.interpolate_log_std = "auto", True
+    assert model.nu_metric is None and model._nu_metric() == "fisher"
+    model.learn(10 * BATCH, reset_num_timesteps=False)
+    assert model._last_nu > 0.6
+    model.qf_updates_ratio = 0.0
+    model._nu_moments = RunningMean(0.9)
+    with th.no_grad():
+        for param in model.policy.qf.parameters():
+            param.copy_(3.0 * th.randn_like(param))
+    model.learn(10 * BATCH, reset_num_timesteps=False)
+    assert model._last_nu < 0.05

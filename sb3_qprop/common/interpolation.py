@@ -33,8 +33,18 @@ standard errors and nearly in full far above them. se(B)^2 is estimated from the
 lower bound B - z se(B) was tried first: with C kept, it made even a critic 4 to 10 standard errors strong look
 misaligned, and nu fell from 1 to 0.03 on the test bandit.) Cauchy-Schwarz (B^2 <= A C) then floors A at B^2 / C,
 so a significant B is not paired with an A that says g* = 0.
+
+The metric. A trust-region step does not follow g(nu) but the natural gradient F^-1 g(nu), scaled to the KL bound,
+and it improves the surrogate by <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of KL. So for such a step the cosine
+that matters is the one in the inner product <a, b> = a^T F^-1 b, and all of A, B, C, tr S and tr S_off can be
+taken in it (:func:`gradient_moments` with ``on_dual`` and ``off_dual``, the segments mapped by F^-1 with
+:func:`batched_conjugate_gradient`). It matters in practice: on Walker2d-v5 the Euclidean cosine of the critic's
+gradient with g* was estimated at 0.2 to 0.6, the Fisher one at 0.1 to 0.2, and trusting the critic by the
+Euclidean one cost half the learning curve (docs/benchmarks/auto_nu.md). A, the batch gradient's signal, is also
+given a standard error (:attr:`GradientMoments.true_sq_var`, a jackknife over the segments), as a diagnostic.
 """
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -70,29 +80,110 @@ class GradientMoments(NamedTuple):
     trace_on: float  # tr S, the variance of g_on
     trace_off: float  # tr S_off, the variance of g_off
     cross_var: float = 0.0  # the variance of the estimate of B
+    true_sq_var: float = 0.0  # the variance of the estimate of A
 
 
-def gradient_moments(on_segments: th.Tensor, off_segments: th.Tensor) -> tuple[th.Tensor, th.Tensor, GradientMoments]:
+def gradient_moments(
+    on_segments: th.Tensor,
+    off_segments: th.Tensor,
+    on_dual: th.Tensor | None = None,
+    off_dual: th.Tensor | None = None,
+) -> tuple[th.Tensor, th.Tensor, GradientMoments]:
     """
     :param on_segments: g_on on each of K time segments of the batch, shape (K, P)
     :param off_segments: g_off on each of K groups of replay states, shape (K', P)
+    :param on_dual: M g_on for each segment, for the moments in the inner product <a, b>_M = a^T M b of a symmetric
+        positive definite M (for a trust-region step, the inverse Fisher: see :func:`batched_conjugate_gradient`);
+        None, with ``off_dual``: the Euclidean moments (M = I)
+    :param off_dual: M g_off for each replay group
     :return: g_on, g_off (the means) and their :class:`GradientMoments`
     """
-    g_on, trace_on = mean_and_trace(on_segments)
-    g_off, trace_off = mean_and_trace(off_segments)
+    if (on_dual is None) != (off_dual is None):
+        raise ValueError("gradient_moments needs both on_dual and off_dual, or neither")
+    on_dual = on_segments if on_dual is None else on_dual
+    off_dual = off_segments if off_dual is None else off_dual
+    g_on, trace_on = _mean_and_metric_trace(on_segments, on_dual)
+    g_off, trace_off = _mean_and_metric_trace(off_segments, off_dual)
+    dual_on, dual_off = on_dual.mean(dim=0), off_dual.mean(dim=0)
     # B = <g_on, g_off> is linear in each factor: its variance is that of <g_on, g_off> over the on-policy segments
     # with g_off fixed, plus that over the replay groups with g_on fixed (the product of the two noises is of
     # second order and left out)
-    cross_var = mean_and_trace((on_segments @ g_off)[:, None]).trace + mean_and_trace((off_segments @ g_on)[:, None]).trace
+    cross_var = (
+        mean_and_trace((on_segments @ dual_off)[:, None]).trace + mean_and_trace((off_segments @ dual_on)[:, None]).trace
+    )
     moments = GradientMoments(
-        true_sq=g_on.square().sum().item() - trace_on,
-        cross=(g_on @ g_off).item(),
-        off_sq=g_off.square().sum().item() - trace_off,
+        true_sq=(g_on @ dual_on).item() - trace_on,
+        cross=(g_on @ dual_off).item(),
+        off_sq=(g_off @ dual_off).item() - trace_off,
         trace_on=trace_on,
         trace_off=trace_off,
         cross_var=cross_var,
+        true_sq_var=_pair_mean_jackknife_var(on_segments, on_dual),
     )
     return g_on, g_off, moments
+
+
+def _mean_and_metric_trace(segments: th.Tensor, dual: th.Tensor) -> MeanAndTrace:
+    """:func:`mean_and_trace` with the trace in the inner product <a, b>_M, from the segments and their M-images"""
+    n_segments = segments.shape[0]
+    if n_segments < 2:
+        raise ValueError(f"mean_and_trace needs at least 2 segments, got {n_segments}")
+    mean = segments.mean(dim=0)
+    trace = ((segments - mean) * (dual - dual.mean(dim=0))).sum().item() / (n_segments * (n_segments - 1))
+    return MeanAndTrace(mean, trace)
+
+
+def _pair_mean_jackknife_var(segments: th.Tensor, dual: th.Tensor) -> float:
+    """
+    The jackknife variance of A = |g|^2 - tr S, which is the mean of <g_j, g_k> over the K (K - 1) ordered pairs of
+    distinct segments (a U-statistic). Where the batch is mostly noise (tr S >> A), the error of tr S, a sample
+    variance of K segments, dominates that of A; a delta method in g alone would miss it.
+
+    :param segments: K >= 3 segment estimates, shape (K, P)
+    :param dual: their images M g_k under the metric of the inner product (the segments themselves for Euclidean)
+    :return: the jackknife estimate of the variance of A (0 for K < 3)
+    """
+    n_segments = segments.shape[0]
+    if n_segments < 3:
+        return 0.0
+    gram = segments @ dual.T
+    gram = (gram + gram.T) / 2  # symmetric up to the accuracy of M (an inexact solve)
+    pair_sum = gram.sum() - gram.diagonal().sum()
+    # leaving segment k out removes its row and column: 2 sum_{j != k} <g_j, g_k>
+    leave_one_out = (pair_sum - 2 * (gram.sum(dim=1) - gram.diagonal())) / ((n_segments - 1) * (n_segments - 2))
+    return ((n_segments - 1) / n_segments * (leave_one_out - leave_one_out.mean()).square().sum()).item()
+
+
+def batched_conjugate_gradient(
+    matrix_product: Callable[[th.Tensor], th.Tensor], rhs: th.Tensor, max_iter: int, residual_tol: float = 1e-10
+) -> th.Tensor:
+    """
+    Conjugate gradient on several right-hand sides at once, each with its own step sizes (the rows of ``rhs``).
+
+    :param matrix_product: V -> V M^T for a symmetric positive definite M and a stack of vectors V, shape (R, P)
+    :param rhs: the right-hand sides b_r, shape (R, P)
+    :param max_iter: CG iterations (as the trust-region step's ``cg_max_steps``)
+    :param residual_tol: a row whose squared residual falls below this stops changing
+    :return: the approximate solutions x_r of M x_r = b_r, shape (R, P)
+    """
+    solution = th.zeros_like(rhs)
+    residual = rhs.clone()
+    direction = rhs.clone()
+    residual_sq = residual.square().sum(dim=1)
+    for _ in range(max_iter):
+        active = residual_sq > residual_tol
+        if not bool(active.any()):
+            break
+        product = matrix_product(direction)
+        curvature = (direction * product).sum(dim=1)
+        alpha = th.where(active, residual_sq / curvature.clamp_min(1e-30), th.zeros(()))
+        solution = solution + alpha[:, None] * direction
+        residual = residual - alpha[:, None] * product
+        new_residual_sq = residual.square().sum(dim=1)
+        beta = th.where(active, new_residual_sq / residual_sq.clamp_min(1e-30), th.zeros(()))
+        direction = residual + beta[:, None] * direction
+        residual_sq = new_residual_sq
+    return solution
 
 
 def direction_cosine(nu: th.Tensor, moments: GradientMoments, horizon: float) -> th.Tensor:
@@ -142,9 +233,13 @@ def interpolation_weight(moments: GradientMoments, horizon: float, confidence: f
 class RunningMean:
     """
     Exponential moving average of :class:`GradientMoments` across iterations, with Adam's bias correction: the first
-    value is taken as it is, later ones enter with weight ``1 - decay``. ``cross_var``, the variance of the estimate
-    of B, is averaged as the variance of that weighted mean of independent estimates, sum w_i^2 v_i / (sum w_i)^2.
+    value is taken as it is, later ones enter with weight ``1 - decay``. The variances of the estimates of B and A
+    (``cross_var``, ``true_sq_var``) are averaged as the variances of those weighted means of independent estimates,
+    sum w_i^2 v_i / (sum w_i)^2.
     """
+
+    #: the fields that hold variances of estimates
+    VARIANCES = ("cross_var", "true_sq_var")
 
     def __init__(self, decay: float):
         if not 0 <= decay < 1:
@@ -152,12 +247,14 @@ class RunningMean:
         self.decay = decay
         self.average = np.zeros(len(GradientMoments._fields))
         self.weight = 0.0
-        self.square_weighted_var = 0.0
+        self.square_weighted_var = np.zeros(len(self.VARIANCES))
 
     def update(self, moments: GradientMoments) -> GradientMoments:
         """:return: the average including ``moments``"""
         self.average = self.decay * self.average + (1 - self.decay) * np.asarray(moments, dtype=np.float64)
         self.weight = self.decay * self.weight + (1 - self.decay)
-        self.square_weighted_var = self.decay**2 * self.square_weighted_var + (1 - self.decay) ** 2 * moments.cross_var
+        variances = np.array([getattr(moments, name) for name in self.VARIANCES])
+        self.square_weighted_var = self.decay**2 * self.square_weighted_var + (1 - self.decay) ** 2 * variances
         average = GradientMoments(*(float(value) for value in self.average / self.weight))
-        return average._replace(cross_var=self.square_weighted_var / self.weight**2)
+        variance = self.square_weighted_var / self.weight**2
+        return average._replace(**{name: float(value) for name, value in zip(self.VARIANCES, variance, strict=True)})

@@ -36,18 +36,26 @@ from sb3_qprop.common.control_variate import (
 from sb3_qprop.common.critic import critic_update  # noqa: F401 (imported from here before critic_training existed)
 from sb3_qprop.common.critic_training import CriticSettings, target_policy_noise, train_critic
 from sb3_qprop.common.fast_critic import copy_flat_into, fused_update_problem, supports_fused_update
-from sb3_qprop.common.interpolation import RunningMean, gradient_moments, interpolation_weight
+from sb3_qprop.common.interpolation import (
+    RunningMean,
+    batched_conjugate_gradient,
+    gradient_moments,
+    interpolation_weight,
+)
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
 SelfQProp = TypeVar("SelfQProp", bound="QProp")
 
 POLICY_UPDATES = ("trpo", "adam")
 ANALYTIC_SCALINGS = ("consistent", "original")
+NU_METRICS = ("euclidean", "fisher")
 #: nu="auto": time segments of the batch (and groups of replay states) for tr S, the decay of the averages, and the
 #: standard errors below which the critic's evidence B counts as 0 (:func:`~sb3_qprop.common.interpolation.confident_moments`)
 AUTO_NU_SEGMENTS = 8
 AUTO_NU_DECAY = 0.9
 AUTO_NU_CONFIDENCE = 2.0
+#: nu_metric="fisher": states of each set (batch, replay) on which the metric's Fisher is estimated, evenly spaced
+AUTO_NU_FISHER_STATES = 1024
 
 
 class QProp(OnPolicyAlgorithm):
@@ -130,6 +138,14 @@ class QProp(OnPolicyAlgorithm):
         (closer to the current policy); ``None``: the whole buffer
     :param nu_horizon: For ``nu="auto"``: the number of iterations over which the bias of the off-policy term is
         assumed to add up while the noise of the on-policy term averages out (H above); larger trusts the critic less
+    :param nu_metric: For ``nu="auto"``: the inner product in which the cosine between g(nu) and the true gradient is
+        measured; ``None`` (default): the policy step's own, ``"fisher"`` with ``policy_update="trpo"`` and
+        ``"euclidean"`` with ``"adam"``. ``"euclidean"``: in parameter space. ``"fisher"`` (``policy_update="trpo"``
+        only): in the inverse Fisher's, <a, b> = a^T F^-1 b with the F of the trust-region step (batch states, and
+        replay states with ``replay_trust_region``): the cosine of the natural-gradient steps F^-1 g(nu) that the
+        policy takes, which gain a surrogate improvement of <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of KL. F is
+        estimated on ``AUTO_NU_FISHER_STATES`` evenly spaced states of each set; the cost is one batched CG solve
+        (``cg_max_steps``) of the 2 ``AUTO_NU_SEGMENTS`` segment gradients per iteration
     :param interpolate_log_std: ``True`` (the estimator of Eq. 17 as written): nu also weighs the log-std's
         gradient, which the off-policy term lacks, so nu = 1 leaves sigma unchanged. ``False``: nu weighs the mean
         network's gradient only and the log-std keeps its on-policy gradient at full weight (the Fisher of a Gaussian
@@ -214,6 +230,7 @@ class QProp(OnPolicyAlgorithm):
         off_policy_batch_size: int = 4096,
         off_policy_window: int | None = None,
         nu_horizon: float = 10.0,
+        nu_metric: str | None = None,
         interpolate_log_std: bool = True,
         replay_trust_region: bool = False,
         fused_critic: bool = True,
@@ -261,6 +278,7 @@ class QProp(OnPolicyAlgorithm):
         self.off_policy_batch_size = off_policy_batch_size
         self.off_policy_window = off_policy_window
         self.nu_horizon = nu_horizon
+        self.nu_metric = nu_metric
         self.interpolate_log_std = interpolate_log_std
         self.replay_trust_region = replay_trust_region
         self.fused_critic = fused_critic
@@ -326,7 +344,12 @@ class QProp(OnPolicyAlgorithm):
 
     def _check_hyperparameters(self) -> None:
         """Raise a ValueError naming the first bad hyperparameter."""
-        choices = {"eta_mode": ETA_MODES, "policy_update": POLICY_UPDATES, "analytic_scaling": ANALYTIC_SCALINGS}
+        choices = {
+            "eta_mode": ETA_MODES,
+            "policy_update": POLICY_UPDATES,
+            "analytic_scaling": ANALYTIC_SCALINGS,
+            "nu_metric": (None, *NU_METRICS),
+        }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"Unknown {name} {getattr(self, name)!r}, expected one of {allowed}")
@@ -365,6 +388,11 @@ class QProp(OnPolicyAlgorithm):
             raise ValueError(f"line_search_shrinking_factor must be in (0, 1), got {self.line_search_shrinking_factor}")
         if not (self.nu == "auto" or _is_weight(self.nu)):
             raise ValueError(f"nu must be a float in [0, 1] or 'auto', got {self.nu!r}")
+        if self.nu_metric == "fisher" and self.policy_update != "trpo":
+            raise ValueError(
+                f"nu_metric='fisher' is the metric of the trust-region step, but policy_update={self.policy_update!r}: "
+                "use nu_metric='euclidean'"
+            )
         if not _is_count(self.off_policy_batch_size):
             raise ValueError(f"off_policy_batch_size must be an integer >= 1, got {self.off_policy_batch_size!r}")
         if not (self.off_policy_window is None or _is_count(self.off_policy_window)):
@@ -749,6 +777,7 @@ class QProp(OnPolicyAlgorithm):
         analytic_scale: float,
         replay_observations: th.Tensor,
         actor_params: list[nn.Parameter],
+        fisher: tuple[th.Tensor, Distribution, tuple[th.Tensor, Distribution] | None] | None = None,
     ) -> float:
         """
         The nu of this iteration: ``self.nu``, or for ``"auto"`` the nu that maximises the expected cosine of
@@ -757,6 +786,9 @@ class QProp(OnPolicyAlgorithm):
         many groups of the replay states, the moments averaged across iterations.
 
         Also logs the off-policy term's share of the gradient, |nu g_off| / (|(1 - nu) g_on| + |nu g_off|).
+
+        :param fisher: for ``nu_metric="fisher"``: (batch states, the old policy on them, the replay states and the old
+            policy on them or None), the states whose KL the trust-region step bounds
         """
         n_segments = AUTO_NU_SEGMENTS if self.nu == "auto" else 1
         # the coordinates that nu weighs: all of the actor's, or without the log-std (interpolate_log_std=False)
@@ -774,10 +806,23 @@ class QProp(OnPolicyAlgorithm):
                 eta[segment],
                 analytic_scale,
             )
-            on_policy.append(_flat_gradient(objective, actor_params)[weighed])
-            off_policy.append(_flat_gradient(self._off_policy_objective(replay_group, analytic_scale), actor_params)[weighed])
+            on_policy.append(_flat_gradient(objective, actor_params) * weighed)
+            off_policy.append(_flat_gradient(self._off_policy_objective(replay_group, analytic_scale), actor_params) * weighed)
         if self.nu == "auto":
-            g_on, g_off, moments = gradient_moments(th.stack(on_policy), th.stack(off_policy))
+            on_segments, off_segments = th.stack(on_policy), th.stack(off_policy)
+            on_dual = off_dual = None
+            if fisher is not None:
+                # F^-1 g for every segment, by CG on the Fisher of the trust-region step; the Fisher of a Gaussian
+                # policy is block-diagonal in (mu, log sigma), so F^-1 maps the mean network's coordinates to
+                # themselves and the masked-out log-std stays 0
+                observations, old_distribution, replay = fisher
+                subsample = _evenly_spaced(len(observations), AUTO_NU_FISHER_STATES)
+                if replay is not None:
+                    replay = (replay[0][_evenly_spaced(len(replay[0]), AUTO_NU_FISHER_STATES)], replay[1])
+                product = self._fisher_matrix_product(actor_params, observations[subsample], old_distribution, replay)
+                duals = batched_conjugate_gradient(product, th.cat([on_segments, off_segments]), self.cg_max_steps)
+                on_dual, off_dual = (duals * weighed).split([len(on_segments), len(off_segments)])
+            g_on, g_off, moments = gradient_moments(on_segments, off_segments, on_dual, off_dual)
             moments = self._nu_moments.update(moments)
             positive = moments.true_sq > 0 and moments.off_sq > 0
             cosine = moments.cross / np.sqrt(moments.true_sq * moments.off_sq) if positive else 0.0
@@ -785,12 +830,82 @@ class QProp(OnPolicyAlgorithm):
             self.logger.record("train/nu_noise_ratio", moments.trace_on / max(abs(moments.true_sq), 1e-30))
             # B in standard errors: the critic earns nu > 0 only above AUTO_NU_CONFIDENCE
             self.logger.record("train/nu_critic_evidence", moments.cross / max(np.sqrt(moments.cross_var), 1e-30))
+            # A, the batch gradient's signal, in standard errors (a diagnostic; the rule takes A as it is)
+            self.logger.record("train/nu_signal_evidence", moments.true_sq / max(np.sqrt(moments.true_sq_var), 1e-30))
             nu = interpolation_weight(moments, self.nu_horizon, confidence=AUTO_NU_CONFIDENCE)
         else:
             (g_on,), (g_off,), nu = on_policy, off_policy, float(self.nu)
         on_norm, off_norm = (1 - nu) * g_on.norm().item(), nu * g_off.norm().item()
         self.logger.record("train/off_policy_share", off_norm / (on_norm + off_norm) if on_norm + off_norm > 0 else 0.0)
         return nu
+
+    def _nu_metric(self) -> str:
+        """:return: the metric of nu="auto" (``nu_metric``, or for ``None`` that of the policy step)"""
+        if self.nu_metric is not None:
+            return self.nu_metric
+        return "fisher" if self.policy_update == "trpo" else "euclidean"
+
+    def _fisher_matrix_product(
+        self,
+        actor_params: list[nn.Parameter],
+        observations: th.Tensor,
+        old_distribution: Distribution,
+        replay: tuple[th.Tensor, Distribution] | None,
+    ) -> Callable[[th.Tensor], th.Tensor]:
+        """
+        The matrix of the trust-region step for a stack of vectors: V -> V (F + cg_damping I), V of shape (R, P), with F
+        the Fisher (the KL Hessian at theta_old) on the batch states, plus that on the replay states where given.
+
+        For the diagonal Gaussian policy with a state-independent log-std, F is known in closed form. The step's KL is
+        SB3's ``kl_divergence(...).mean()``, the mean over states and action dimensions (d of them, as in
+        sb3-contrib's TRPO), so F is E_s[J(s)^T diag(sigma^-2) J(s)] / d on the mean network's parameters (J the
+        Jacobian of mu(s)), 2 I / d on the log-std, and 0 between the two. So the R products are one batched
+        Jacobian-vector product (forward mode) and one batched vector-Jacobian product per set of states. The
+        double-backward product of :meth:`hessian_vector_product` (which the step itself uses), batched through
+        ``autograd.grad(is_grads_batched=True)``, took 1.8 times as long (16 vectors, 6144 Walker2d states).
+
+        :param old_distribution: the policy on ``observations`` at theta_old; with ``replay``, the replay states and
+            the policy on them (the closed form needs only sigma, which is the same for every state)
+        """
+        del old_distribution  # the closed form: only sigma enters, and theta = theta_old here
+        mean_network = _MeanActions(self.policy)
+        names = [name for name, _ in self.policy.actor_named_parameters()]
+        is_mean = [param is not self.policy.log_std for param in actor_params]
+        mean_params = tuple(param.detach() for param, keep in zip(actor_params, is_mean, strict=True) if keep)
+        mean_names = [f"policy.{name}" for name, keep in zip(names, is_mean, strict=True) if keep]
+        sizes = [param.numel() for param in actor_params]
+        inverse_variance = th.exp(-2 * self.policy.log_std.detach())
+        action_dim = self.policy.log_std.numel()
+        state_sets = [observations] + ([] if replay is None else [replay[0]])
+
+        def product(vectors: th.Tensor) -> th.Tensor:
+            pieces = vectors.split(sizes, dim=1)
+            tangents = tuple(
+                piece.reshape(len(vectors), *param.shape)
+                for piece, param, keep in zip(pieces, actor_params, is_mean, strict=True)
+                if keep
+            )
+            mean_product = [th.zeros_like(tangent) for tangent in tangents]
+            for states in state_sets:
+
+                def mean_actions(*params: th.Tensor, states: th.Tensor = states) -> th.Tensor:
+                    return th.func.functional_call(mean_network, dict(zip(mean_names, params, strict=True)), (states,))
+
+                jacobian_vectors = th.func.vmap(lambda *tangent: th.func.jvp(mean_actions, mean_params, tangent)[1])(
+                    *tangents
+                )  # (R, N, A)
+                _, vector_jacobian = th.func.vjp(mean_actions, *mean_params)
+                weighted = jacobian_vectors * inverse_variance / (len(states) * action_dim)
+                for total, term in zip(mean_product, th.func.vmap(vector_jacobian)(weighted), strict=True):
+                    total += term
+            mean_terms = iter(mean_product)
+            columns = [
+                next(mean_terms).reshape(len(vectors), -1) if keep else 2.0 * len(state_sets) / action_dim * piece
+                for piece, keep in zip(pieces, is_mean, strict=True)
+            ]
+            return th.cat(columns, dim=1) + self.cg_damping * vectors
+
+        return product
 
     def _trpo_step(
         self,
@@ -944,23 +1059,24 @@ class QProp(OnPolicyAlgorithm):
         eta, signal, scale, taylor_adv = self._policy_batch(observations, actions, advantages, eta_mode)
         actor_params = [param for _, param in self.policy.actor_named_parameters()]
         # the off-policy term (Eq. 17) once the critic is trained; nu = 0 draws nothing from the replay buffer
-        nu, replay_observations = 0.0, None
+        nu, replay_observations, old_replay_distribution = 0.0, None, None
         if self.nu != 0 and self._n_qf_updates > 0:
             replay_observations = self._replay_observations()
-            nu = self._interpolation_weight(rollout_data, signal, eta, scale, replay_observations, actor_params)
+        with th.no_grad():
+            old_distribution = copy.copy(self.policy.get_distribution(observations))
+            if replay_observations is not None:
+                old_replay_distribution = copy.copy(self.policy.get_distribution(replay_observations))
+        replay = None
+        if self.policy_update == "trpo" and self.replay_trust_region and replay_observations is not None:
+            replay = (replay_observations, old_replay_distribution)
+        if replay_observations is not None:
+            fisher = (observations, old_distribution, replay) if self._nu_metric() == "fisher" else None
+            nu = self._interpolation_weight(rollout_data, signal, eta, scale, replay_observations, actor_params, fisher)
         self._last_nu = nu
         surrogate = partial(
             self._surrogate, observations, actions, rollout_data.old_log_prob, signal, eta, scale, nu, replay_observations
         )
-        with th.no_grad():
-            old_distribution = copy.copy(self.policy.get_distribution(observations))
-            old_replay_distribution = None
-            if replay_observations is not None:
-                old_replay_distribution = copy.copy(self.policy.get_distribution(replay_observations))
         if self.policy_update == "trpo":
-            replay = None
-            if self.replay_trust_region and replay_observations is not None:
-                replay = (replay_observations, old_replay_distribution)
             success, kl_div = self._trpo_step(actor_params, surrogate, old_distribution, replay)
             self.logger.record("train/is_line_search_success", float(success))
         else:
@@ -1158,6 +1274,11 @@ def _flat_gradient(output: th.Tensor, params: list[nn.Parameter]) -> th.Tensor:
     return th.cat([gradient.flatten() for gradient in _gradients(output, params)])
 
 
+def _evenly_spaced(length: int, count: int) -> th.Tensor:
+    """:return: ``min(length, count)`` evenly spaced indices into ``range(length)``"""
+    return th.linspace(0, length - 1, min(length, count)).round().long()
+
+
 def _is_weight(value: Any) -> bool:
     """:return: whether ``value`` is a number in [0, 1] (not a bool; NaN is not)"""
     return not isinstance(value, bool) and isinstance(value, (int, float)) and 0 <= value <= 1
@@ -1185,3 +1306,14 @@ def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -
         )
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(f"QProp supports Box observation spaces only, got {observation_space}")
+
+
+class _MeanActions(nn.Module):
+    """mu_theta(s) of a policy as a module's forward pass, for ``torch.func.functional_call``"""
+
+    def __init__(self, policy: QPropPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return self.policy.mean_actions(observations)
