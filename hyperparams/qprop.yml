@@ -77,9 +77,13 @@ HalfCheetah-v5:
 # and TRPO's 2270 +- 327; final return 3470 +- 98 against 3021 +- 452 and 3453 +- 100. Not on Walker2d, where the
 # same setting lost (825 +- 244 against 1502 +- 305 with nu = 0), nor on HalfCheetah, where it was level with
 # nu = 0 within a spread of +-800 to +-1200.
+#
+# The metric is the Euclidean one it was measured with. nu_metric 'fisher' (the class default for nu='auto' with
+# TRPO since the third round) gave 2277 +- 97 on Hopper, within the spread (auto_nu.md, third round).
 Hopper-v5:
   <<: *mujoco-defaults
   nu: 'auto'
+  nu_metric: 'euclidean'
   interpolate_log_std: false
   replay_trust_region: true
 
