@@ -380,7 +380,7 @@ def test_fisher_matrix_product_is_the_trust_region_matrix():
     with th.no_grad():
         old = copy.copy(model.policy.get_distribution(observations))
         old_replay = copy.copy(model.policy.get_distribution(replay_observations))
-    product = model._fisher_matrix_product(actor_params, observations, old, (replay_observations, old_replay))
+    product = model._fisher_matrix_product(actor_params, [observations, replay_observations])
     vectors = th.randn(3, sum(param.numel() for param in actor_params), generator=th.Generator().manual_seed(10))
     expected = []
     for obs, distribution in ((observations, old), (replay_observations, old_replay)):

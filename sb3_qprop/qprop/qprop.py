@@ -777,7 +777,7 @@ class QProp(OnPolicyAlgorithm):
         analytic_scale: float,
         replay_observations: th.Tensor,
         actor_params: list[nn.Parameter],
-        fisher: tuple[th.Tensor, Distribution, tuple[th.Tensor, Distribution] | None] | None = None,
+        fisher_states: list[th.Tensor] | None = None,
     ) -> float:
         """
         The nu of this iteration: ``self.nu``, or for ``"auto"`` the nu that maximises the expected cosine of
@@ -787,8 +787,8 @@ class QProp(OnPolicyAlgorithm):
 
         Also logs the off-policy term's share of the gradient, |nu g_off| / (|(1 - nu) g_on| + |nu g_off|).
 
-        :param fisher: for ``nu_metric="fisher"``: (batch states, the old policy on them, the replay states and the old
-            policy on them or None), the states whose KL the trust-region step bounds
+        :param fisher_states: for ``nu_metric="fisher"``: the sets of states whose KL the trust-region step bounds
+            (the batch states, and the replay states with ``replay_trust_region``)
         """
         n_segments = AUTO_NU_SEGMENTS if self.nu == "auto" else 1
         # the coordinates that nu weighs: all of the actor's, or without the log-std (interpolate_log_std=False)
@@ -811,15 +811,12 @@ class QProp(OnPolicyAlgorithm):
         if self.nu == "auto":
             on_segments, off_segments = th.stack(on_policy), th.stack(off_policy)
             on_dual = off_dual = None
-            if fisher is not None:
+            if fisher_states is not None:
                 # F^-1 g for every segment, by CG on the Fisher of the trust-region step; the Fisher of a Gaussian
                 # policy is block-diagonal in (mu, log sigma), so F^-1 maps the mean network's coordinates to
                 # themselves and the masked-out log-std stays 0
-                observations, old_distribution, replay = fisher
-                subsample = _evenly_spaced(len(observations), AUTO_NU_FISHER_STATES)
-                if replay is not None:
-                    replay = (replay[0][_evenly_spaced(len(replay[0]), AUTO_NU_FISHER_STATES)], replay[1])
-                product = self._fisher_matrix_product(actor_params, observations[subsample], old_distribution, replay)
+                subsets = [states[_evenly_spaced(len(states), AUTO_NU_FISHER_STATES)] for states in fisher_states]
+                product = self._fisher_matrix_product(actor_params, subsets)
                 duals = batched_conjugate_gradient(product, th.cat([on_segments, off_segments]), self.cg_max_steps)
                 on_dual, off_dual = (duals * weighed).split([len(on_segments), len(off_segments)])
             g_on, g_off, moments = gradient_moments(on_segments, off_segments, on_dual, off_dual)
@@ -846,15 +843,12 @@ class QProp(OnPolicyAlgorithm):
         return "fisher" if self.policy_update == "trpo" else "euclidean"
 
     def _fisher_matrix_product(
-        self,
-        actor_params: list[nn.Parameter],
-        observations: th.Tensor,
-        old_distribution: Distribution,
-        replay: tuple[th.Tensor, Distribution] | None,
+        self, actor_params: list[nn.Parameter], state_sets: list[th.Tensor]
     ) -> Callable[[th.Tensor], th.Tensor]:
         """
         The matrix of the trust-region step for a stack of vectors: V -> V (F + cg_damping I), V of shape (R, P), with F
-        the Fisher (the KL Hessian at theta_old) on the batch states, plus that on the replay states where given.
+        the sum over ``state_sets`` of the Fisher (the KL Hessian at theta_old, the current parameters) on each set:
+        the batch states, and the replay states with ``replay_trust_region``.
 
         For the diagonal Gaussian policy with a state-independent log-std, F is known in closed form. The step's KL is
         SB3's ``kl_divergence(...).mean()``, the mean over states and action dimensions (d of them, as in
@@ -863,11 +857,7 @@ class QProp(OnPolicyAlgorithm):
         Jacobian-vector product (forward mode) and one batched vector-Jacobian product per set of states. The
         double-backward product of :meth:`hessian_vector_product` (which the step itself uses), batched through
         ``autograd.grad(is_grads_batched=True)``, took 1.8 times as long (16 vectors, 6144 Walker2d states).
-
-        :param old_distribution: the policy on ``observations`` at theta_old; with ``replay``, the replay states and
-            the policy on them (the closed form needs only sigma, which is the same for every state)
         """
-        del old_distribution  # the closed form: only sigma enters, and theta = theta_old here
         mean_network = _MeanActions(self.policy)
         names = [name for name, _ in self.policy.actor_named_parameters()]
         is_mean = [param is not self.policy.log_std for param in actor_params]
@@ -876,7 +866,6 @@ class QProp(OnPolicyAlgorithm):
         sizes = [param.numel() for param in actor_params]
         inverse_variance = th.exp(-2 * self.policy.log_std.detach())
         action_dim = self.policy.log_std.numel()
-        state_sets = [observations] + ([] if replay is None else [replay[0]])
 
         def product(vectors: th.Tensor) -> th.Tensor:
             pieces = vectors.split(sizes, dim=1)
@@ -1070,8 +1059,10 @@ class QProp(OnPolicyAlgorithm):
         if self.policy_update == "trpo" and self.replay_trust_region and replay_observations is not None:
             replay = (replay_observations, old_replay_distribution)
         if replay_observations is not None:
-            fisher = (observations, old_distribution, replay) if self._nu_metric() == "fisher" else None
-            nu = self._interpolation_weight(rollout_data, signal, eta, scale, replay_observations, actor_params, fisher)
+            fisher_states = None
+            if self._nu_metric() == "fisher":
+                fisher_states = [observations] + ([] if replay is None else [replay_observations])
+            nu = self._interpolation_weight(rollout_data, signal, eta, scale, replay_observations, actor_params, fisher_states)
         self._last_nu = nu
         surrogate = partial(
             self._surrogate, observations, actions, rollout_data.old_log_prob, signal, eta, scale, nu, replay_observations
