@@ -225,13 +225,8 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
         critic_seconds = [0.0]
         time_critic_training(models["qprop"], critic_seconds)
         rates: dict[str, list[float]] = {name: [] for name in ASYNC_ALGOS}
-        shares: dict[str, list[float]] = {
-            "qprop_critic": [],
-            "qprop_async_wait": [],
-            "qprop_async_background": [],
-            "qprop_async_small_wait": [],
-            "qprop_async_small_background": [],
-        }
+        shares: dict[str, list[float]] = {"qprop_critic": []}
+        shares.update({f"{name}_{what}": [] for name in ASYNC_ALGOS[2:] for what in ("wait", "background")})
         async_stats = []
         for _ in range(args.rounds):
             for name, model in models.items():

@@ -181,6 +181,15 @@ def _fit_bandit_critic(reward_noise: float) -> QProp:
     return model.learn(2000)
 
 
+def _randomise_critic(model: QProp) -> None:
+    """Replace the critic by a random, steep one that stays (no more critic training), and restart nu's averages."""
+    model.qf_updates_ratio = 0.0
+    model._nu_moments = RunningMean(0.9)
+    with th.no_grad():
+        for param in model.policy.qf.parameters():
+            param.copy_(3.0 * th.randn_like(param))
+
+
 @pytest.mark.parametrize("interpolate_log_std", [True, False])
 def test_auto_nu_on_the_bandit(interpolate_log_std):
     """
@@ -202,11 +211,7 @@ def test_auto_nu_on_the_bandit(interpolate_log_std):
     # first): nu stays small there, but above 0 (0.84 and 0.19 here).
     assert model._last_nu > (0.6 if interpolate_log_std else 0.1)
 
-    model.qf_updates_ratio = 0.0  # no more critic training: the random critic stays
-    model._nu_moments = RunningMean(0.9)
-    with th.no_grad():
-        for param in model.policy.qf.parameters():
-            param.copy_(3.0 * th.randn_like(param))
+    _randomise_critic(model)
     model.learn(10 * BATCH, reset_num_timesteps=False)
     assert model._last_nu < 0.05
 
@@ -401,10 +406,6 @@ def test_auto_nu_in_the_fisher_metric():
     assert model.nu_metric is None and model._nu_metric() == "fisher"
     model.learn(10 * BATCH, reset_num_timesteps=False)
     assert model._last_nu > 0.6
-    model.qf_updates_ratio = 0.0
-    model._nu_moments = RunningMean(0.9)
-    with th.no_grad():
-        for param in model.policy.qf.parameters():
-            param.copy_(3.0 * th.randn_like(param))
+    _randomise_critic(model)
     model.learn(10 * BATCH, reset_num_timesteps=False)
     assert model._last_nu < 0.05

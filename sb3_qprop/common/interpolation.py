@@ -63,12 +63,7 @@ def mean_and_trace(segment_estimates: th.Tensor) -> MeanAndTrace:
     :param segment_estimates: K >= 2 independent estimates of the same vector, shape (K, P)
     :return: their mean and the trace of the covariance of that mean, sum_k |g_k - g|^2 / (K (K - 1))
     """
-    n_segments = segment_estimates.shape[0]
-    if n_segments < 2:
-        raise ValueError(f"mean_and_trace needs at least 2 segments, got {n_segments}")
-    mean = segment_estimates.mean(dim=0)
-    trace = (segment_estimates - mean).square().sum().item() / (n_segments * (n_segments - 1))
-    return MeanAndTrace(mean, trace)
+    return _mean_and_metric_trace(segment_estimates, segment_estimates)
 
 
 class GradientMoments(NamedTuple):

@@ -1048,26 +1048,26 @@ class QProp(OnPolicyAlgorithm):
         eta, signal, scale, taylor_adv = self._policy_batch(observations, actions, advantages, eta_mode)
         actor_params = [param for _, param in self.policy.actor_named_parameters()]
         # the off-policy term (Eq. 17) once the critic is trained; nu = 0 draws nothing from the replay buffer
-        nu, replay_observations, old_replay_distribution = 0.0, None, None
+        nu, replay_observations = 0.0, None
         if self.nu != 0 and self._n_qf_updates > 0:
             replay_observations = self._replay_observations()
-        with th.no_grad():
-            old_distribution = copy.copy(self.policy.get_distribution(observations))
-            if replay_observations is not None:
-                old_replay_distribution = copy.copy(self.policy.get_distribution(replay_observations))
-        replay = None
-        if self.policy_update == "trpo" and self.replay_trust_region and replay_observations is not None:
-            replay = (replay_observations, old_replay_distribution)
-        if replay_observations is not None:
-            fisher_states = None
+            fisher_states = None  # nu_metric="fisher" (TRPO only): the states whose KL the step bounds
             if self._nu_metric() == "fisher":
-                fisher_states = [observations] + ([] if replay is None else [replay_observations])
+                fisher_states = [observations] + ([replay_observations] if self.replay_trust_region else [])
             nu = self._interpolation_weight(rollout_data, signal, eta, scale, replay_observations, actor_params, fisher_states)
         self._last_nu = nu
         surrogate = partial(
             self._surrogate, observations, actions, rollout_data.old_log_prob, signal, eta, scale, nu, replay_observations
         )
+        with th.no_grad():
+            old_distribution = copy.copy(self.policy.get_distribution(observations))
+            old_replay_distribution = None
+            if replay_observations is not None:
+                old_replay_distribution = copy.copy(self.policy.get_distribution(replay_observations))
         if self.policy_update == "trpo":
+            replay = None
+            if self.replay_trust_region and replay_observations is not None:
+                replay = (replay_observations, old_replay_distribution)
             success, kl_div = self._trpo_step(actor_params, surrogate, old_distribution, replay)
             self.logger.record("train/is_line_search_success", float(success))
         else:
