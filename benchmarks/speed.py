@@ -13,6 +13,11 @@ Speed benchmark, all measured in one run on one machine, reported as ratios (tim
    per start method, and the per-round spread. Each round is one ``learn()`` call of ``--env-steps`` steps, so the
    asynchronous side pays its per-call costs in every round: the start of the critic process (overlapped with the
    first batch) and the last round of the call (which ends before ``learn()`` returns); both are reported.
+4. With ``--contention``: the ceiling of (3) on this machine. TRPO's env steps per second alone, and while a second
+   process runs QProp's critic updates on the other core (busy ``--contention-duty`` of the wall-clock), for each
+   configuration of ``--async-configs``. QProp with ``async_critic`` does at least TRPO's work in its main process
+   (the same collection, value fit and trust-region step, plus its own terms) while its critic process runs, so it
+   cannot run faster than TRPO does beside the busy critic: that ratio bounds (3) from above.
 
 The measurements are interleaved (A B A B ...) and the median of the per-round ratios is reported. The load average
 at the start and the end is recorded: ratios measured on a loaded machine are not comparable with idle ones.
@@ -20,13 +25,16 @@ at the start and the end is recorded: ratios measured on a loaded machine are no
     python benchmarks/speed.py                       # Hopper-v5, writes docs/benchmarks/speed.md and speed.json
     python benchmarks/speed.py --rounds 1 --critic-updates 200 --env-steps 2000 --output /tmp/speed   # smoke run
     python benchmarks/speed.py --async-critic --only-async --env-steps 20000 --rounds 5   # issue 9, idle machine
+    python benchmarks/speed.py --contention --only-async --async-configs dummy:2 --env-steps 20000   # its ceiling
 """
 
 import argparse
 import json
+import multiprocessing as mp
 import os
 import statistics
 import time
+from multiprocessing.synchronize import Event
 from pathlib import Path
 
 import numpy as np
@@ -215,6 +223,26 @@ def bench_startup(env_id: str, methods: list[str]) -> dict[str, float]:
     return seconds
 
 
+def rate_summary(rates: dict[str, list[float]], baseline: str) -> dict:
+    """
+    :param rates: env steps per second of each round, per row; the rounds of all rows interleaved
+    :param baseline: the row the others are divided by, round by round
+    :return: the per-row medians (``steps_per_s``), the medians of the per-round ratios to ``baseline``
+        (``ratio_over_<baseline>``), those ratios (``ratio_over_<baseline>_per_round``) and ``rates``
+    """
+    ratios = {
+        name: [r / b for r, b in zip(values, rates[baseline], strict=True)]
+        for name, values in rates.items()
+        if name != baseline
+    }
+    return {
+        "steps_per_s": {name: statistics.median(values) for name, values in rates.items()},
+        f"ratio_over_{baseline}": {name: statistics.median(values) for name, values in ratios.items()},
+        f"ratio_over_{baseline}_per_round": ratios,
+        "rates": rates,
+    }
+
+
 def bench_async(env_id: str, args: argparse.Namespace) -> dict:
     """QProp with and without async_critic next to TRPO, interleaved, for each vec-env configuration."""
     results = []
@@ -247,18 +275,14 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
                     shares[f"{name}_background"].append(stats["round_seconds"] / elapsed)
         for model in models.values():
             model.get_env().close()
-        ratios = {name: [r / t for r, t in zip(rates[name], rates["trpo"], strict=True)] for name in ASYNC_ALGOS[1:]}
         results.append(
             {
                 "vec_env": vec_env,
                 "n_envs": n_envs,
-                "steps_per_s": {name: statistics.median(values) for name, values in rates.items()},
-                "ratio_over_trpo": {name: statistics.median(values) for name, values in ratios.items()},
-                "ratio_over_trpo_per_round": ratios,
+                **rate_summary(rates, "trpo"),
                 "critic_share": {name: statistics.median(values) for name, values in shares.items()},
                 "critic_share_per_round": shares,
                 "async_critic_stats": async_stats,
-                "rates": rates,
             }
         )
     return {
@@ -271,6 +295,88 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
         "startup_seconds": bench_startup(env_id, args.startup_methods),
         "configs": results,
     }
+
+
+#: critic updates per chunk of the busy process of ``--contention`` (it sleeps after each chunk to meet its duty)
+CONTENTION_CHUNK = 100
+
+
+def _busy_critic(model: QProp, duty: float, stop: Event, ready: Event) -> None:
+    """Child process of ``--contention``: QProp's critic updates, busy ``duty`` of the wall-clock, until ``stop``."""
+    th.set_num_threads(1)
+    ready.set()
+    while not stop.is_set():
+        start = time.perf_counter()
+        model._train_critic(CONTENTION_CHUNK)
+        if duty < 1.0:
+            time.sleep((time.perf_counter() - start) * (1.0 - duty) / duty)
+
+
+def bench_contention(env_id: str, args: argparse.Namespace) -> dict:
+    """TRPO alone and beside a process that runs QProp's critic updates, interleaved, per vec-env configuration."""
+    critic_model = QProp("MlpPolicy", env_id, n_steps=2000, learning_starts=2000, qf_batch_size=args.qf_batch_size, seed=0)
+    critic_model.qf_updates_ratio = 0.0  # fill the replay buffer without training the critic
+    critic_model.learn(4000)
+    context = mp.get_context("fork")  # the child inherits the model as it is, nothing is pickled
+    results = []
+    for vec_env, n_envs in args.async_configs:
+        model = make_async_algo("trpo", env_id, vec_env, n_envs, args.n_steps, args)
+        model.learn(args.n_steps * n_envs, reset_num_timesteps=False)  # warm up
+        rates: dict[str, list[float]] = {"alone": [], **{f"beside_{duty}": [] for duty in args.contention_duty}}
+        for _ in range(args.rounds):
+            for key in rates:
+                process, stop = None, context.Event()
+                if key != "alone":
+                    ready = context.Event()
+                    duty = float(key.removeprefix("beside_"))
+                    process = context.Process(target=_busy_critic, args=(critic_model, duty, stop, ready), daemon=True)
+                    process.start()
+                    ready.wait()
+                try:
+                    start = time.perf_counter()
+                    model.learn(args.env_steps, reset_num_timesteps=False)
+                    rates[key].append(args.env_steps / (time.perf_counter() - start))
+                finally:
+                    if process is not None:
+                        stop.set()
+                        process.join()
+        model.get_env().close()
+        results.append({"vec_env": vec_env, "n_envs": n_envs, **rate_summary(rates, "alone")})
+    return {
+        "env": env_id,
+        "n_steps": args.n_steps,
+        "steps_per_round": args.env_steps,
+        "qf_batch_size": args.qf_batch_size,
+        "critic_chunk": CONTENTION_CHUNK,
+        "duties": list(args.contention_duty),
+        "configs": results,
+    }
+
+
+def contention_markdown(section: dict) -> list[str]:
+    lines = [
+        f"## The ceiling of `async_critic` on this machine ({section['env']}, n_steps={section['n_steps']} per env)",
+        "",
+        "sb3-contrib TRPO alone, and while a second process runs QProp's critic updates (minibatch "
+        f"{section['qf_batch_size']}, chunks of {section['critic_chunk']}) on the other core, busy the given share "
+        f"of the wall-clock; {section['steps_per_round']} env steps per round. QProp with `async_critic` does at "
+        "least TRPO's work in its main process while its critic process runs, so TRPO's ratio beside the busy "
+        "critic bounds QProp's from above.",
+        "",
+        "| vec env | TRPO alone, env steps/s | beside the critic, busy | env steps/s | ratio to alone | per-round ratios |",
+        "|---|---:|---|---:|---:|---|",
+    ]
+    for config in section["configs"]:
+        label = f"{config['vec_env']} x {config['n_envs']}"
+        for duty in section["duties"]:
+            key = f"beside_{duty}"
+            lines.append(
+                f"| {label} | {config['steps_per_s']['alone']:.0f} | {100 * duty:.0f}% | "
+                f"{config['steps_per_s'][key]:.0f} | {config['ratio_over_alone'][key]:.2f} "
+                f"| {_spread(config['ratio_over_alone_per_round'][key])} |"
+            )
+    lines.append("")
+    return lines
 
 
 def async_markdown(section: dict) -> list[str]:
@@ -328,6 +434,8 @@ def to_markdown(result: dict, command: str) -> str:
         lines += sync_markdown(result)
     if "async" in result:
         lines += async_markdown(result["async"])
+    if "contention" in result:
+        lines += contention_markdown(result["contention"])
     return "\n".join(lines)
 
 
@@ -372,7 +480,17 @@ def main() -> None:
     parser.add_argument("--n-steps", type=int, default=1000)
     parser.add_argument("--qf-updates-ratio", type=float, default=1.0)
     parser.add_argument("--async-critic", action="store_true", help="also measure QProp(async_critic=True)")
-    parser.add_argument("--only-async", action="store_true", help="with --async-critic: skip measurements 1 and 2")
+    parser.add_argument(
+        "--only-async", action="store_true", help="with --async-critic or --contention: skip measurements 1 and 2"
+    )
+    parser.add_argument("--contention", action="store_true", help="also measure TRPO alone and beside a busy critic process")
+    parser.add_argument(
+        "--contention-duty",
+        type=float,
+        nargs="+",
+        default=[1.0, 0.6],
+        help="with --contention: shares of the wall-clock the critic process is busy, each in (0, 1]",
+    )
     parser.add_argument(
         "--async-configs",
         type=parse_config,
@@ -386,8 +504,10 @@ def main() -> None:
     )
     parser.add_argument("--output", type=Path, default=Path("docs/benchmarks"))
     args = parser.parse_args()
-    if args.only_async and not args.async_critic:
-        parser.error("--only-async needs --async-critic")
+    if args.only_async and not (args.async_critic or args.contention):
+        parser.error("--only-async needs --async-critic or --contention")
+    if not all(0.0 < duty <= 1.0 for duty in args.contention_duty):
+        parser.error(f"--contention-duty: each value must be in (0, 1], got {args.contention_duty}")
     th.set_num_threads(1)
     np.random.seed(0)
 
@@ -397,6 +517,8 @@ def main() -> None:
         result["env_steps"] = bench_env_steps(args.env, args.env_steps, args.rounds, args.n_steps, args.qf_updates_ratio)
     if args.async_critic:
         result["async"] = bench_async(args.env, args)
+    if args.contention:
+        result["contention"] = bench_contention(args.env, args)
     result["load_average"]["end"] = list(os.getloadavg())
     result["machine"] = machine_info()
 

@@ -2,9 +2,11 @@
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
-from tests.test_benchmarks_smoke import run_script
+from tests.test_benchmarks_smoke import ROOT, run_script
 
 ARGS = [
     "--env", "Pendulum-v1",
@@ -65,3 +67,29 @@ def test_speed_benchmark_async_critic(tmp_path: Path) -> None:
     markdown = (tmp_path / "speed.md").read_text()
     assert "| dummy x 1 | QProp, `async_critic=True` |" in markdown
     assert "Start-up of the critic process" in markdown and "Load average" in markdown
+
+
+def test_speed_benchmark_contention(tmp_path: Path) -> None:
+    """The ceiling measurement alone: TRPO alone and beside a busy critic process, which is stopped after each round."""
+    args = ["--env", "Pendulum-v1", "--rounds", "2", "--env-steps", "400", "--n-steps", "200"]
+    contention = ["--contention", "--only-async", "--async-configs", "dummy:1", "--contention-duty", "1.0", "0.5"]
+    run_script("speed.py", *args, *contention, "--output", str(tmp_path))
+    result = json.loads((tmp_path / "speed.json").read_text())
+    assert "async" not in result and "critic" not in result
+    (config,) = result["contention"]["configs"]
+    assert set(config["rates"]) == {"alone", "beside_1.0", "beside_0.5"}
+    assert all(len(rates) == 2 and min(rates) > 0 for rates in config["rates"].values())
+    for key in ("beside_1.0", "beside_0.5"):
+        expected = [r / a for r, a in zip(config["rates"][key], config["rates"]["alone"], strict=True)]
+        assert config["ratio_over_alone_per_round"][key] == expected
+    assert "| dummy x 1 |" in (tmp_path / "speed.md").read_text()
+
+
+def test_speed_benchmark_rejects_bad_duty(tmp_path: Path) -> None:
+    """A duty outside (0, 1] is refused by the parser, before anything is measured or written."""
+    command = [sys.executable, str(ROOT / "benchmarks" / "speed.py"), "--contention", "--only-async"]
+    process = subprocess.run(
+        [*command, "--contention-duty", "0", "--output", str(tmp_path / "out")], capture_output=True, text=True, cwd=ROOT
+    )
+    assert process.returncode == 2 and "--contention-duty" in process.stderr
+    assert not (tmp_path / "out").exists()
