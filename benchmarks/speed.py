@@ -14,10 +14,11 @@ Speed benchmark, all measured in one run on one machine, reported as ratios (tim
    asynchronous side pays its per-call costs in every round: the start of the critic process (overlapped with the
    first batch) and the last round of the call (which ends before ``learn()`` returns); both are reported.
 4. With ``--contention``: the ceiling of (3) on this machine. TRPO's env steps per second alone, and while a second
-   process runs QProp's critic updates on the other core (busy ``--contention-duty`` of the wall-clock), for each
-   configuration of ``--async-configs``. QProp with ``async_critic`` does at least TRPO's work in its main process
-   (the same collection, value fit and trust-region step, plus its own terms) while its critic process runs, so it
-   cannot run faster than TRPO does beside the busy critic: that ratio bounds (3) from above.
+   process (forked: Linux only) runs QProp's critic updates on another core (not pinned), busy ``--contention-duty``
+   of the wall-clock, for each configuration of ``--async-configs``. QProp with ``async_critic`` does at least
+   TRPO's work in its main process (the same collection, value fit and trust-region step, plus its own terms) while
+   its critic process runs, so it cannot run faster than TRPO does beside the busy critic: that ratio bounds (3)
+   from above.
 
 The measurements are interleaved (A B A B ...) and the median of the per-round ratios is reported. The load average
 at the start and the end is recorded: ratios measured on a loaded machine are not comparable with idle ones.
@@ -29,11 +30,13 @@ at the start and the end is recorded: ratios measured on a loaded machine are no
 """
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
 import statistics
 import time
+from collections.abc import Iterator
 from multiprocessing.synchronize import Event
 from pathlib import Path
 
@@ -302,44 +305,70 @@ CONTENTION_CHUNK = 100
 
 
 def _busy_critic(model: QProp, duty: float, stop: Event, ready: Event) -> None:
-    """Child process of ``--contention``: QProp's critic updates, busy ``duty`` of the wall-clock, until ``stop``."""
+    """
+    Child process of ``--contention``: QProp's critic updates, busy ``duty`` of the wall-clock, until ``stop`` is set
+    or the parent process is gone.
+    """
     th.set_num_threads(1)
+    parent = mp.parent_process()
     ready.set()
-    while not stop.is_set():
+    while not stop.is_set() and (parent is None or parent.is_alive()):
         start = time.perf_counter()
         model._train_critic(CONTENTION_CHUNK)
         if duty < 1.0:
-            time.sleep((time.perf_counter() - start) * (1.0 - duty) / duty)
+            stop.wait((time.perf_counter() - start) * (1.0 - duty) / duty)
+
+
+@contextlib.contextmanager
+def busy_critic(model: QProp, duty: float) -> Iterator[None]:
+    """
+    Run :func:`_busy_critic` in a forked process (Linux) for the duration of the ``with`` block; the process is
+    stopped and joined when the block ends, also on an exception or a KeyboardInterrupt.
+
+    :raises RuntimeError: if the process does not start within a minute or fails: then the block did not run beside
+        a busy critic, and its measurement is not one of contention
+    """
+    context = mp.get_context("fork")  # the child inherits the model as it is, nothing is pickled
+    stop, ready = context.Event(), context.Event()
+    process = context.Process(target=_busy_critic, args=(model, duty, stop, ready), daemon=True)
+    process.start()
+    try:
+        if not ready.wait(60):
+            raise RuntimeError(f"the busy critic process did not start (exit code {process.exitcode})")
+        yield
+    finally:
+        stop.set()
+        process.join(10)
+        if process.is_alive():
+            process.terminate()
+            process.join()
+    if process.exitcode != 0:
+        raise RuntimeError(f"the busy critic process failed (exit code {process.exitcode}) during the measurement")
 
 
 def bench_contention(env_id: str, args: argparse.Namespace) -> dict:
-    """TRPO alone and beside a process that runs QProp's critic updates, interleaved, per vec-env configuration."""
-    critic_model = QProp("MlpPolicy", env_id, n_steps=2000, learning_starts=2000, qf_batch_size=args.qf_batch_size, seed=0)
+    """
+    TRPO alone and beside a process that runs QProp's critic updates, per vec-env configuration; the rounds
+    interleaved, in reversed order every other round.
+    """
+    critic_model = QProp(
+        "MlpPolicy", env_id, n_steps=2000, learning_starts=2000, qf_batch_size=args.qf_batch_size, device="cpu", seed=0
+    )
     critic_model.qf_updates_ratio = 0.0  # fill the replay buffer without training the critic
     critic_model.learn(4000)
-    context = mp.get_context("fork")  # the child inherits the model as it is, nothing is pickled
+    critic_model.get_env().close()
     results = []
     for vec_env, n_envs in args.async_configs:
         model = make_async_algo("trpo", env_id, vec_env, n_envs, args.n_steps, args)
         model.learn(args.n_steps * n_envs, reset_num_timesteps=False)  # warm up
         rates: dict[str, list[float]] = {"alone": [], **{f"beside_{duty}": [] for duty in args.contention_duty}}
-        for _ in range(args.rounds):
-            for key in rates:
-                process, stop = None, context.Event()
-                if key != "alone":
-                    ready = context.Event()
-                    duty = float(key.removeprefix("beside_"))
-                    process = context.Process(target=_busy_critic, args=(critic_model, duty, stop, ready), daemon=True)
-                    process.start()
-                    ready.wait()
-                try:
+        for round_index in range(args.rounds):
+            for key in list(rates) if round_index % 2 == 0 else reversed(list(rates)):
+                beside = key != "alone"
+                with busy_critic(critic_model, float(key.removeprefix("beside_"))) if beside else contextlib.nullcontext():
                     start = time.perf_counter()
                     model.learn(args.env_steps, reset_num_timesteps=False)
                     rates[key].append(args.env_steps / (time.perf_counter() - start))
-                finally:
-                    if process is not None:
-                        stop.set()
-                        process.join()
         model.get_env().close()
         results.append({"vec_env": vec_env, "n_envs": n_envs, **rate_summary(rates, "alone")})
     return {
@@ -358,7 +387,7 @@ def contention_markdown(section: dict) -> list[str]:
         f"## The ceiling of `async_critic` on this machine ({section['env']}, n_steps={section['n_steps']} per env)",
         "",
         "sb3-contrib TRPO alone, and while a second process runs QProp's critic updates (minibatch "
-        f"{section['qf_batch_size']}, chunks of {section['critic_chunk']}) on the other core, busy the given share "
+        f"{section['qf_batch_size']}, chunks of {section['critic_chunk']}) on another core, busy the given share "
         f"of the wall-clock; {section['steps_per_round']} env steps per round. QProp with `async_critic` does at "
         "least TRPO's work in its main process while its critic process runs, so TRPO's ratio beside the busy "
         "critic bounds QProp's from above.",
@@ -506,8 +535,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.only_async and not (args.async_critic or args.contention):
         parser.error("--only-async needs --async-critic or --contention")
-    if not all(0.0 < duty <= 1.0 for duty in args.contention_duty):
-        parser.error(f"--contention-duty: each value must be in (0, 1], got {args.contention_duty}")
+    if not all(0.0 < duty <= 1.0 for duty in args.contention_duty) or len(set(args.contention_duty)) < len(
+        args.contention_duty
+    ):
+        parser.error(f"--contention-duty: distinct values in (0, 1] expected, got {args.contention_duty}")
     th.set_num_threads(1)
     np.random.seed(0)
 

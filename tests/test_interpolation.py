@@ -1,6 +1,7 @@
 """The interpolated estimator g(nu) (Appendix C, Eq. 17; IPG) and the automatic choice of nu."""
 
 import copy
+import pickle
 
 import numpy as np
 import pandas as pd
@@ -21,6 +22,7 @@ from sb3_qprop.common.interpolation import (
     interpolation_weight,
     mean_and_trace,
 )
+from sb3_qprop.qprop import qprop as qprop_module
 from tests.envs import QuadraticBandit
 
 BATCH = 32
@@ -94,6 +96,19 @@ def test_running_mean():
     assert second.true_sq == pytest.approx((0.25 * 1 + 0.5 * 3) / 0.75)
     with pytest.raises(ValueError, match="decay"):
         RunningMean(1.0)
+
+
+def test_running_mean_unpickles_an_older_layout():
+    """An average pickled with other moments (an older version's fields) starts afresh; a current one is kept."""
+    average = RunningMean(0.5)
+    average.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0))
+    kept = pickle.loads(pickle.dumps(average))
+    assert np.array_equal(kept.average, average.average) and kept.weight == average.weight
+    average.average, average.square_weighted_var = np.ones(len(GradientMoments._fields) - 1), 0.3
+    old = pickle.loads(pickle.dumps(average))
+    assert old.weight == 0.0 and np.array_equal(old.average, np.zeros(len(GradientMoments._fields)))
+    first = GradientMoments(3.0, 2.0, 1.0, 4.0, 5.0)
+    assert old.update(first) == first
 
 
 def _bandit_model(**kwargs) -> QProp:
@@ -394,6 +409,23 @@ def test_fisher_matrix_product_is_the_trust_region_matrix():
         expected.append(th.stack([model.hessian_vector_product(actor_params, grad_kl, vector) for vector in vectors]))
     # each hessian_vector_product adds the damping; the sum of the two Fishers is damped once
     assert th.allclose(product(vectors), expected[0] + expected[1] - model.cg_damping * vectors, atol=1e-6)
+
+
+def test_auto_nu_skips_non_finite_moments(monkeypatch):
+    """Non-finite moments give nu = 0 for the iteration, with a warning, and leave the running average as it was."""
+    model = _bandit_model(nu="auto").learn(2 * BATCH)
+    average, weight = model._nu_moments.average.copy(), model._nu_moments.weight
+    assert weight > 0
+
+    def non_finite(*args, **kwargs):
+        g_on, g_off, moments = gradient_moments(*args, **kwargs)
+        return g_on, g_off, moments._replace(cross=float("nan"))
+
+    monkeypatch.setattr(qprop_module, "gradient_moments", non_finite)
+    with pytest.warns(RuntimeWarning, match="non-finite gradient moments"):
+        model.learn(BATCH, reset_num_timesteps=False)
+    assert model._last_nu == 0.0
+    assert np.array_equal(model._nu_moments.average, average) and model._nu_moments.weight == weight
 
 
 def test_auto_nu_in_the_fisher_metric():

@@ -72,6 +72,7 @@ def test_save_load_interpolation_and_twin_critics(tmp_path):
     """nu='auto' (with its averaged moments), the off-policy settings and TD3's critic options survive save/load."""
     kwargs = dict(
         nu="auto",
+        nu_metric="euclidean",
         off_policy_batch_size=32,
         off_policy_window=100,
         nu_horizon=5.0,
@@ -82,7 +83,8 @@ def test_save_load_interpolation_and_twin_critics(tmp_path):
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL, **kwargs).learn(256)
     model.save(tmp_path / "qprop")
     loaded = QProp.load(tmp_path / "qprop")
-    for name in ("nu", "off_policy_batch_size", "off_policy_window", "nu_horizon", "target_policy_noise", "_last_nu"):
+    names = ("nu", "nu_metric", "off_policy_batch_size", "off_policy_window", "nu_horizon", "target_policy_noise")
+    for name in (*names, "_last_nu"):
         assert getattr(loaded, name) == getattr(model, name), name
     assert np.array_equal(loaded._nu_moments.average, model._nu_moments.average) and model._nu_moments.weight > 0
     assert len(loaded.policy.qf_twins) == 1

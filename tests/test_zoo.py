@@ -212,13 +212,18 @@ def test_sampler_covers_the_paper_sweep(monkeypatch):
         "eta_mode": ("conservative", "aggressive", "standard"),
         "critic": ("paper", "td3"),
         "nu": ("0.0", "0.2", "0.5", "1.0", "auto"),
-        "nu_metric": ("fisher", "euclidean"),  # for nu="auto"
+        "nu_metric": ("step", "euclidean"),  # for nu="auto"; "step" is None, valid with TRPO and with Adam
     }
     for trial in study.trials:
         QProp("MlpPolicy", ENV, **sample_qprop_params(optuna.trial.FixedTrial(trial.params), 1, 1, {}))
     td3 = sample_qprop_params(optuna.trial.FixedTrial({**study.trials[0].params, "critic": "td3", "nu": "0.5"}), 1, 1, {})
     assert td3["nu"] == 0.5 and td3["policy_kwargs"]["n_critics"] == 2 and td3["qf_learning_rate"] == 3e-4
     assert convert_qprop_params({"critic": "td3", "nu": "auto"})["nu"] == "auto"
+    for policy_update in ("trpo", "adam"):  # every sampled metric is valid with either step of the YAML
+        for metric, expected in (("step", None), ("euclidean", "euclidean")):
+            params = convert_qprop_params({"nu": "auto", "nu_metric": metric})
+            assert params["nu_metric"] == expected
+            QProp("MlpPolicy", ENV, policy_update=policy_update, **params)
     with pytest.raises(ValueError, match="critic preset"):
         convert_qprop_params({"critic": "sac"})
     monkeypatch.setenv(N_STEPS_CHOICES_ENV, "128,256")

@@ -35,17 +35,21 @@ misaligned, and nu fell from 1 to 0.03 on the test bandit.) Cauchy-Schwarz (B^2 
 so a significant B is not paired with an A that says g* = 0.
 
 The metric. A trust-region step does not follow g(nu) but the natural gradient F^-1 g(nu), scaled to the KL bound,
-and it improves the surrogate by <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of KL. So for such a step the cosine
+and it improves the surrogate by <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of sqrt(2 KL). So for such a step the cosine
 that matters is the one in the inner product <a, b> = a^T F^-1 b, and all of A, B, C, tr S and tr S_off can be
 taken in it (:func:`gradient_moments` with ``on_dual`` and ``off_dual``, the segments mapped by F^-1 with
 :func:`batched_conjugate_gradient`). It matters in practice: on Walker2d-v5 the Euclidean cosine of the critic's
 gradient with g* was estimated at 0.2 to 0.6, the Fisher one at 0.1 to 0.2, and trusting the critic by the
 Euclidean one cost half the learning curve (docs/benchmarks/auto_nu.md). A, the batch gradient's signal, is also
 given a standard error (:attr:`GradientMoments.true_sq_var`, a jackknife over the segments), as a diagnostic.
+F^-1 is applied by CG truncated at the step's own ``cg_max_steps``, as the step applies it: so the inner product
+is that of the directions the step actually takes, not an exact a^T F^-1 b (a truncated solve depends on b
+nonlinearly, and with a small damping a converged one would blow up the directions outside the span of the Fisher's
+estimate, which the truncation leaves near their start).
 """
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -142,7 +146,7 @@ def _pair_mean_jackknife_var(segments: th.Tensor, dual: th.Tensor) -> float:
     if n_segments < 3:
         return 0.0
     gram = segments @ dual.T
-    gram = (gram + gram.T) / 2  # symmetric up to the accuracy of M (an inexact solve)
+    gram = (gram + gram.T) / 2  # symmetric only up to the accuracy of the duals (a truncated CG solve)
     pair_sum = gram.sum() - gram.diagonal().sum()
     # leaving segment k out removes its row and column: 2 sum_{j != k} <g_j, g_k>
     leave_one_out = (pair_sum - 2 * (gram.sum(dim=1) - gram.diagonal())) / ((n_segments - 1) * (n_segments - 2))
@@ -240,9 +244,19 @@ class RunningMean:
         if not 0 <= decay < 1:
             raise ValueError(f"decay must be in [0, 1), got {decay}")
         self.decay = decay
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every value averaged so far."""
         self.average = np.zeros(len(GradientMoments._fields))
         self.weight = 0.0
         self.square_weighted_var = np.zeros(len(self.VARIANCES))
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickle; an average saved by a version with other moments (a different length) starts afresh."""
+        self.__dict__.update(state)
+        if len(self.average) != len(GradientMoments._fields) or np.shape(self.square_weighted_var) != (len(self.VARIANCES),):
+            self.reset()
 
     def update(self, moments: GradientMoments) -> GradientMoments:
         """:return: the average including ``moments``"""

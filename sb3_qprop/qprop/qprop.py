@@ -143,7 +143,7 @@ class QProp(OnPolicyAlgorithm):
         ``"euclidean"`` with ``"adam"``. ``"euclidean"``: in parameter space. ``"fisher"`` (``policy_update="trpo"``
         only): in the inverse Fisher's, <a, b> = a^T F^-1 b with the F of the trust-region step (batch states, and
         replay states with ``replay_trust_region``): the cosine of the natural-gradient steps F^-1 g(nu) that the
-        policy takes, which gain a surrogate improvement of <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of KL. F is
+        policy takes, which gain a surrogate improvement of <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of sqrt(2 KL). F is
         estimated on ``AUTO_NU_FISHER_STATES`` evenly spaced states of each set; the cost is one batched CG solve
         (``cg_max_steps``) of the 2 ``AUTO_NU_SEGMENTS`` segment gradients per iteration
     :param interpolate_log_std: ``True`` (the estimator of Eq. 17 as written): nu also weighs the log-std's
@@ -793,7 +793,10 @@ class QProp(OnPolicyAlgorithm):
         n_segments = AUTO_NU_SEGMENTS if self.nu == "auto" else 1
         # the coordinates that nu weighs: all of the actor's, or without the log-std (interpolate_log_std=False)
         weighed = th.cat(
-            [th.full((param.numel(),), self.interpolate_log_std or param is not self.policy.log_std) for param in actor_params]
+            [
+                th.full((param.numel(),), self.interpolate_log_std or param is not self.policy.log_std, device=param.device)
+                for param in actor_params
+            ]
         )
         on_policy, off_policy = [], []
         segments = th.arange(len(signal)).tensor_split(n_segments)
@@ -820,6 +823,16 @@ class QProp(OnPolicyAlgorithm):
                 duals = batched_conjugate_gradient(product, th.cat([on_segments, off_segments]), self.cg_max_steps)
                 on_dual, off_dual = (duals * weighed).split([len(on_segments), len(off_segments)])
             g_on, g_off, moments = gradient_moments(on_segments, off_segments, on_dual, off_dual)
+            if not np.all(np.isfinite(moments)):
+                # a non-finite gradient (e.g. a diverged policy) would stay in the running average for good
+                warnings.warn(
+                    f"nu='auto': non-finite gradient moments {moments}, nu = 0 for this iteration (the average of the "
+                    "moments is left as it was)",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+                self.logger.record("train/off_policy_share", 0.0)
+                return 0.0
             moments = self._nu_moments.update(moments)
             positive = moments.true_sq > 0 and moments.off_sq > 0
             cosine = moments.cross / np.sqrt(moments.true_sq * moments.off_sq) if positive else 0.0
@@ -867,6 +880,16 @@ class QProp(OnPolicyAlgorithm):
         inverse_variance = th.exp(-2 * self.policy.log_std.detach())
         action_dim = self.policy.log_std.numel()
 
+        def mean_actions_on(states: th.Tensor) -> Callable[..., th.Tensor]:
+            def mean_actions(*params: th.Tensor) -> th.Tensor:
+                return th.func.functional_call(mean_network, dict(zip(mean_names, params, strict=True)), (states,))
+
+            return mean_actions
+
+        # per set of states: mu(s; params), and its vector-Jacobian product (one forward pass, shared by every product)
+        mean_functions = [mean_actions_on(states) for states in state_sets]
+        vector_jacobians = [th.func.vjp(function, *mean_params)[1] for function in mean_functions]
+
         def product(vectors: th.Tensor) -> th.Tensor:
             pieces = vectors.split(sizes, dim=1)
             tangents = tuple(
@@ -875,15 +898,10 @@ class QProp(OnPolicyAlgorithm):
                 if keep
             )
             mean_product = [th.zeros_like(tangent) for tangent in tangents]
-            for states in state_sets:
-
-                def mean_actions(*params: th.Tensor, states: th.Tensor = states) -> th.Tensor:
-                    return th.func.functional_call(mean_network, dict(zip(mean_names, params, strict=True)), (states,))
-
-                jacobian_vectors = th.func.vmap(lambda *tangent: th.func.jvp(mean_actions, mean_params, tangent)[1])(
-                    *tangents
-                )  # (R, N, A)
-                _, vector_jacobian = th.func.vjp(mean_actions, *mean_params)
+            for states, mean_actions, vector_jacobian in zip(state_sets, mean_functions, vector_jacobians, strict=True):
+                jacobian_vectors = th.func.vmap(
+                    lambda *tangent, mean_actions=mean_actions: th.func.jvp(mean_actions, mean_params, tangent)[1]
+                )(*tangents)  # (R, N, A)
                 weighted = jacobian_vectors * inverse_variance / (len(states) * action_dim)
                 for total, term in zip(mean_product, th.func.vmap(vector_jacobian)(weighted), strict=True):
                     total += term

@@ -72,14 +72,16 @@ def sample_qprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, additi
     if params["critic"] == "paper":
         params["qf_learning_rate"] = trial.suggest_categorical("qf_learning_rate", [1e-3, 1e-4])
     if params["nu"] == "auto":
-        params["nu_metric"] = trial.suggest_categorical("nu_metric", ["fisher", "euclidean"])
+        # "step": the policy step's own metric (nu_metric=None), valid with either policy_update of the YAML
+        params["nu_metric"] = trial.suggest_categorical("nu_metric", ["step", "euclidean"])
     return convert_qprop_params(params)
 
 
 def convert_qprop_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
     """
     Trial parameters to ``QProp`` keyword arguments (also for rl-zoo3's ``--trial-id``): the critic preset's
-    settings in place of its name, and ``nu`` as a float or ``"auto"``.
+    settings in place of its name, ``nu`` as a float or ``"auto"``, and ``nu_metric="step"`` as None (the metric of
+    the policy step: Fisher with TRPO, Euclidean with Adam).
 
     :param sampled_params: ``trial.params`` of a trial of :func:`sample_qprop_params`
     :return: keyword arguments of ``QProp``
@@ -92,4 +94,6 @@ def convert_qprop_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
         params.setdefault(key, value)
     if isinstance(params.get("nu"), str) and params["nu"] != "auto":
         params["nu"] = float(params["nu"])
+    if params.get("nu_metric") == "step":
+        params["nu_metric"] = None
     return params
