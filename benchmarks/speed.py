@@ -69,10 +69,16 @@ def sb3_style_critic_update(model: QProp, qf_optimizer: th.optim.Optimizer) -> N
     polyak_update(model.policy.qf.parameters(), model.policy.qf_target.parameters(), model.tau)
 
 
-def bench_critic(env_id: str, updates: int, rounds: int, batch_size: int) -> dict:
-    model = QProp("MlpPolicy", env_id, n_steps=2000, learning_starts=2000, qf_batch_size=batch_size, seed=0)
+def filled_critic_model(env_id: str, batch_size: int, device: str = "auto") -> QProp:
+    """:return: a QProp whose replay buffer holds 4000 transitions and whose critic is untrained, for critic updates"""
+    model = QProp("MlpPolicy", env_id, n_steps=2000, learning_starts=2000, qf_batch_size=batch_size, device=device, seed=0)
     model.qf_updates_ratio = 0.0  # fill the replay buffer without training the critic
     model.learn(4000)
+    return model
+
+
+def bench_critic(env_id: str, updates: int, rounds: int, batch_size: int) -> dict:
+    model = filled_critic_model(env_id, batch_size)
     baseline_optimizer = th.optim.Adam(model.policy.qf.parameters(), lr=model.qf_learning_rate)  # SB3's default Adam
     rates: dict[str, list[float]] = {"sb3_style": [], "qprop_autograd": [], "qprop": []}
 
@@ -346,26 +352,28 @@ def busy_critic(model: QProp, duty: float) -> Iterator[None]:
         raise RuntimeError(f"the busy critic process failed (exit code {process.exitcode}) during the measurement")
 
 
+def contention_key(duty: float) -> str:
+    """:return: the row of ``--contention`` beside a critic process busy ``duty`` of the wall-clock"""
+    return f"beside_{duty}"
+
+
 def bench_contention(env_id: str, args: argparse.Namespace) -> dict:
     """
     TRPO alone and beside a process that runs QProp's critic updates, per vec-env configuration; the rounds
     interleaved, in reversed order every other round.
     """
-    critic_model = QProp(
-        "MlpPolicy", env_id, n_steps=2000, learning_starts=2000, qf_batch_size=args.qf_batch_size, device="cpu", seed=0
-    )
-    critic_model.qf_updates_ratio = 0.0  # fill the replay buffer without training the critic
-    critic_model.learn(4000)
+    critic_model = filled_critic_model(env_id, args.qf_batch_size, device="cpu")  # forked: CPU only
     critic_model.get_env().close()
     results = []
     for vec_env, n_envs in args.async_configs:
         model = make_async_algo("trpo", env_id, vec_env, n_envs, args.n_steps, args)
         model.learn(args.n_steps * n_envs, reset_num_timesteps=False)  # warm up
-        rates: dict[str, list[float]] = {"alone": [], **{f"beside_{duty}": [] for duty in args.contention_duty}}
+        duties: dict[str, float | None] = {"alone": None, **{contention_key(d): d for d in args.contention_duty}}
+        rates: dict[str, list[float]] = {key: [] for key in duties}
         for round_index in range(args.rounds):
-            for key in list(rates) if round_index % 2 == 0 else reversed(list(rates)):
-                beside = key != "alone"
-                with busy_critic(critic_model, float(key.removeprefix("beside_"))) if beside else contextlib.nullcontext():
+            for key in list(duties) if round_index % 2 == 0 else reversed(list(duties)):
+                duty = duties[key]
+                with contextlib.nullcontext() if duty is None else busy_critic(critic_model, duty):
                     start = time.perf_counter()
                     model.learn(args.env_steps, reset_num_timesteps=False)
                     rates[key].append(args.env_steps / (time.perf_counter() - start))
@@ -398,7 +406,7 @@ def contention_markdown(section: dict) -> list[str]:
     for config in section["configs"]:
         label = f"{config['vec_env']} x {config['n_envs']}"
         for duty in section["duties"]:
-            key = f"beside_{duty}"
+            key = contention_key(duty)
             lines.append(
                 f"| {label} | {config['steps_per_s']['alone']:.0f} | {100 * duty:.0f}% | "
                 f"{config['steps_per_s'][key]:.0f} | {config['ratio_over_alone'][key]:.2f} "
