@@ -129,8 +129,11 @@ def train_critic(
         else:
             critic_observations, critic_next_observations = observations, next_observations
         columns = (critic_observations, actions, rewards, critic_next_observations, next_mean_actions, not_done_discounts)
-        # the minibatches as views, made by one unbind per column
-        for minibatch in zip(*(column.view(steps, batch_size, -1).unbind(0) for column in columns), strict=True):
+        # the minibatches as views, one step at a time (made all at once, thousands of live tensors would set off
+        # Python's full garbage collections, each a pass over every object of the process)
+        stacked = [column.view(steps, batch_size, -1) for column in columns]
+        for step in range(steps):
+            minibatch = [column[step] for column in stacked]
             if trainer is not None:
                 td_errors.append(trainer(*minibatch))
             else:

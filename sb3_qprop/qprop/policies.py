@@ -1,17 +1,22 @@
 """Policies for Q-Prop: SB3's Gaussian actor-critic plus an off-policy Q critic Q_w(s, a) and its target."""
 
 import copy
+import math
 from typing import Any
 
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.distributions import DiagGaussianDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
 from sb3_qprop.common.critic import QNetwork
 
-__all__ = ["MlpPolicy", "QNetwork", "QPropPolicy"]  # QNetwork lives in common/critic.py; imported here as before
+__all__ = ["MlpPolicy", "QNetwork", "QPropPolicy"]
+
+#: log(sqrt(2 pi)), the constant of the Gaussian log-density, as torch.distributions.Normal.log_prob computes it
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))  # QNetwork lives in common/critic.py; imported here as before
 
 
 class QPropPolicy(ActorCriticPolicy):
@@ -114,6 +119,37 @@ class QPropPolicy(ActorCriticPolicy):
         modules = [self.vf_features_extractor, self.mlp_extractor.value_net, self.value_net]
         value_ids = {id(param) for module in modules for param in module.parameters()} - self._actor_parameter_ids()
         return [param for _, param in self.named_parameters() if id(param) in value_ids]
+
+    def forward(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """
+        SB3's ``ActorCriticPolicy.forward`` (actions, values, log-probabilities; what ``collect_rollouts`` calls at every
+        step), with the diagonal Gaussian computed in place: the same operations as ``torch.distributions.Normal``'s
+        ``rsample`` and ``log_prob`` on the same random numbers, so the same results bit for bit, without building a
+        ``Normal`` object and checking its arguments, which took about a third of the call's time at batch size 1 or 2
+        (``tests/test_policies.py`` checks the equality; docs/benchmarks/speed.md measures the time).
+
+        Other action distributions (gSDE) go through SB3's ``forward``, and so do non-finite means while torch's
+        argument checks are on (its default), so that its error still names the problem.
+        """
+        if not isinstance(self.action_dist, DiagGaussianDistribution):
+            return super().forward(obs, deterministic)
+        features = self.extract_features(obs)
+        if self.share_features_extractor:
+            latent_pi, latent_vf = self.mlp_extractor(features)
+        else:
+            pi_features, vf_features = features
+            latent_pi = self.mlp_extractor.forward_actor(pi_features)
+            latent_vf = self.mlp_extractor.forward_critic(vf_features)
+        values = self.value_net(latent_vf)
+        mean = self.action_net(latent_pi)
+        if th.distributions.Distribution._validate_args and not bool(th.isfinite(mean).all()):
+            return super().forward(obs, deterministic)  # torch's ValueError for the non-finite mean
+        std = th.ones_like(mean) * self.log_std.exp()  # DiagGaussianDistribution.proba_distribution
+        # Normal.rsample: loc + eps * scale, eps from torch.empty(...).normal_() (Normal.mode: loc)
+        actions = mean if deterministic else mean + th.empty_like(mean).normal_() * std
+        # Normal.log_prob, summed over the action dimensions (sum_independent_dims)
+        log_prob = (-((actions - mean) ** 2) / (2 * std**2) - std.log() - _LOG_SQRT_2PI).sum(dim=1)
+        return actions.reshape((-1, *self.action_space.shape)), values, log_prob  # type: ignore[misc]
 
     def mean_actions(self, obs: th.Tensor) -> th.Tensor:
         """:return: mu_theta(s), the mean of the Gaussian policy (before any clipping)"""
