@@ -6,7 +6,8 @@ Speed benchmark, all measured in one run on one machine, reported as ratios (tim
    critic at the policy mean, MSE, ``torch.optim.Adam`` step, ``polyak_update``, one update per call. Same network
    (QProp's default [100, 100] ReLU critic), same minibatch size, same replay buffer.
 2. Environment steps per second of QProp, sb3-contrib TRPO and SB3 PPO with the same ``n_steps`` and ``n_envs``.
-3. With ``--async-critic``: ``QProp(async_critic=True)`` next to QProp and TRPO, for each vec-env configuration of
+3. With ``--async-critic``: ``QProp(async_critic=True)`` next to QProp and TRPO (the rows of ``--async-rows``; also
+   with TRPO's network sizes, or with SB3's rollout forward instead of QPropPolicy's), for each vec-env configuration of
    ``--async-configs`` (DummyVecEnv or SubprocVecEnv, and the number of envs; every algorithm of a configuration gets
    the same), with the critic's share of QProp's wall-clock (synchronous: time in ``_train_critic``; asynchronous: time
    the policy step waited for the critic process, and the critic process's own time), the critic process's start-up
@@ -46,11 +47,12 @@ from machine import machine_info
 from sb3_contrib import TRPO
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from torch.nn import functional as F
 
-from sb3_qprop import QProp
+from sb3_qprop import QProp, QPropPolicy
 from sb3_qprop.common.async_critic import START_METHODS, CriticProcess
 
 
@@ -175,9 +177,21 @@ def bench_env_steps(env_id: str, steps: int, rounds: int, n_steps: int, qf_updat
 
 
 VEC_ENVS = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
-ASYNC_ALGOS = ("trpo", "qprop", "qprop_async", "qprop_async_small")
+#: the rows of the async measurement beside TRPO (``--async-rows``), with their labels
+ASYNC_ROWS = {
+    "qprop": "QProp",
+    "qprop_async": "QProp, `async_critic=True`",
+    "qprop_async_small": "QProp, `async_critic=True`, TRPO's networks (64-64)",
+    "qprop_async_sb3_forward": "QProp, `async_critic=True`, SB3's rollout forward",
+}
 #: TRPO's network sizes (SB3's ActorCriticPolicy default for MLPs), for the ``qprop_async_small`` row
 TRPO_NET_ARCH = dict(pi=[64, 64], vf=[64, 64])
+
+
+class SB3ForwardPolicy(QPropPolicy):
+    """QProp's policy with SB3's ``ActorCriticPolicy.forward`` (a ``Normal`` per step), for ``qprop_async_sb3_forward``."""
+
+    forward = ActorCriticPolicy.forward
 
 
 def parse_config(config: str) -> tuple[str, int]:
@@ -190,8 +204,9 @@ def parse_config(config: str) -> tuple[str, int]:
 
 def make_async_algo(name: str, env_id: str, vec_env: str, n_envs: int, n_steps: int, args: argparse.Namespace):
     """
-    TRPO, QProp, QProp(async_critic=True) or the latter with TRPO's network sizes (``qprop_async_small``) on
-    ``n_envs`` envs in a ``vec_env``, ``n_steps`` per env. QProp takes TRPO's value-function minibatch size, as
+    TRPO or a row of :data:`ASYNC_ROWS`: QProp, QProp(async_critic=True), the latter with TRPO's network sizes
+    (``qprop_async_small``) or with SB3's ``forward`` for the rollout (``qprop_async_sb3_forward``), on ``n_envs``
+    envs in a ``vec_env``, ``n_steps`` per env. QProp takes TRPO's value-function minibatch size, as
     hyperparams/qprop.yml does, so that both fit V_phi in the same number of steps.
     """
     env = make_vec_env(env_id, n_envs=n_envs, seed=0, vec_env_cls=VEC_ENVS[vec_env])
@@ -199,7 +214,7 @@ def make_async_algo(name: str, env_id: str, vec_env: str, n_envs: int, n_steps: 
     if name == "trpo":
         return TRPO("MlpPolicy", env, n_steps=n_steps, batch_size=batch_size, seed=0)
     return QProp(
-        "MlpPolicy",
+        SB3ForwardPolicy if name == "qprop_async_sb3_forward" else "MlpPolicy",
         env,
         n_steps=n_steps,
         batch_size=batch_size,
@@ -256,14 +271,17 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
     """QProp with and without async_critic next to TRPO, interleaved, for each vec-env configuration."""
     results = []
     for vec_env, n_envs in args.async_configs:
-        models = {name: make_async_algo(name, env_id, vec_env, n_envs, args.n_steps, args) for name in ASYNC_ALGOS}
+        names = ["trpo", *args.async_rows]
+        models = {name: make_async_algo(name, env_id, vec_env, n_envs, args.n_steps, args) for name in names}
         for model in models.values():  # warm up (and fill QProp's replay buffer past learning_starts)
             model.learn(args.n_steps * n_envs, reset_num_timesteps=False)
         critic_seconds = [0.0]
-        time_critic_training(models["qprop"], critic_seconds)
-        rates: dict[str, list[float]] = {name: [] for name in ASYNC_ALGOS}
-        shares: dict[str, list[float]] = {"qprop_critic": []}
-        shares.update({f"{name}_{what}": [] for name in ASYNC_ALGOS[2:] for what in ("wait", "background")})
+        if "qprop" in models:
+            time_critic_training(models["qprop"], critic_seconds)
+        rates: dict[str, list[float]] = {name: [] for name in names}
+        shares: dict[str, list[float]] = {"qprop_critic": []} if "qprop" in models else {}
+        asynchronous = [name for name in names if name.startswith("qprop_async")]
+        shares.update({f"{name}_{what}": [] for name in asynchronous for what in ("wait", "background")})
         async_stats = []
         for _ in range(args.rounds):
             for name, model in models.items():
@@ -278,7 +296,7 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
                     shares["qprop_critic"].append(critic_seconds[0] / elapsed)
                 elif name.startswith("qprop_async"):
                     stats = dict(model._async_critic_stats)
-                    if name == "qprop_async":
+                    if name == asynchronous[0]:
                         async_stats.append(stats)
                     shares[f"{name}_wait"].append(stats["wait_seconds"] / elapsed)
                     shares[f"{name}_background"].append(stats["round_seconds"] / elapsed)
@@ -301,6 +319,7 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
         "qf_updates_ratio": args.qf_updates_ratio,
         "qf_batch_size": args.qf_batch_size,
         "start_method": args.start_method,
+        "rows": list(args.async_rows),
         "startup_seconds": bench_startup(env_id, args.startup_methods),
         "configs": results,
     }
@@ -424,7 +443,8 @@ def async_markdown(section: dict) -> list[str]:
         f"critic process started with {section['start_method']!r}; {section['steps_per_round']} env steps per round "
         "(one `learn()` call each). QProp's value function takes TRPO's minibatch size (n_steps x n_envs / 8), as "
         "in hyperparams/qprop.yml; its networks are its defaults (the paper's: policy 100-50-25, value 100-100) "
-        "except in the row with TRPO's (64-64).",
+        "except in the row with TRPO's (64-64). The row with SB3's rollout forward replaces QPropPolicy.forward "
+        "(the Gaussian computed in place) with SB3's ActorCriticPolicy.forward (a torch Normal per step).",
         "",
         "| vec env | algorithm | env steps/s | ratio to TRPO | per-round ratios | critic share of wall-clock |",
         "|---|---|---|---|---|---|",
@@ -433,16 +453,17 @@ def async_markdown(section: dict) -> list[str]:
         label = f"{config['vec_env']} x {config['n_envs']}"
         share, rates, ratios = config["critic_share"], config["steps_per_s"], config["ratio_over_trpo_per_round"]
         lines.append(f"| {label} | sb3-contrib TRPO | {rates['trpo']:.0f} | 1.00 | | |")
-        lines.append(
-            f"| {label} | QProp | {rates['qprop']:.0f} | {config['ratio_over_trpo']['qprop']:.2f} "
-            f"| {_spread(ratios['qprop'])} | {100 * share['qprop_critic']:.0f}% (`_train_critic`) |"
-        )
-        for name, what in (("qprop_async", ""), ("qprop_async_small", ", TRPO's networks (64-64)")):
+        for name in section.get("rows", ASYNC_ROWS):  # JSON of runs before --async-rows: all but the last row
+            if name not in rates:
+                continue
+            if name == "qprop":
+                critic = f"{100 * share['qprop_critic']:.0f}% (`_train_critic`)"
+            else:
+                wait, background = 100 * share[name + "_wait"], 100 * share[name + "_background"]
+                critic = f"{wait:.0f}% waiting ({background:.0f}% in the critic process)"
             lines.append(
-                f"| {label} | QProp, `async_critic=True`{what} | {rates[name]:.0f} "
-                f"| {config['ratio_over_trpo'][name]:.2f} | {_spread(ratios[name])} "
-                f"| {100 * share[name + '_wait']:.0f}% waiting ({100 * share[name + '_background']:.0f}% in the "
-                "critic process) |"
+                f"| {label} | {ASYNC_ROWS[name]} | {rates[name]:.0f} | {config['ratio_over_trpo'][name]:.2f} "
+                f"| {_spread(ratios[name])} | {critic} |"
             )
     startup = ", ".join(f"{method} {seconds:.2f} s" for method, seconds in section["startup_seconds"].items())
     lines += ["", f"Start-up of the critic process until it is ready for a round: {startup}.", ""]
@@ -534,6 +555,13 @@ def main() -> None:
         nargs="+",
         default=[("dummy", 1), ("dummy", 2), ("subproc", 2)],
         help="vec-env configurations of the async measurement, VEC_ENV:N_ENVS (dummy or subproc)",
+    )
+    parser.add_argument(
+        "--async-rows",
+        choices=list(ASYNC_ROWS),
+        nargs="+",
+        default=["qprop", "qprop_async", "qprop_async_small"],
+        help="rows of the async measurement beside TRPO: " + "; ".join(f"{k}: {v}" for k, v in ASYNC_ROWS.items()),
     )
     parser.add_argument("--start-method", choices=START_METHODS, default="spawn", help="async_critic_start_method")
     parser.add_argument(

@@ -47,7 +47,8 @@ def test_speed_benchmark_async_critic(tmp_path: Path) -> None:
     """The async_critic measurement alone (--only-async), with fork to keep it short."""
     args = ["--env", "Pendulum-v1", "--rounds", "2", "--env-steps", "400", "--n-steps", "200"]
     async_args = ["--async-critic", "--only-async", "--async-configs", "dummy:1", "--start-method", "fork"]
-    run_script("speed.py", *args, *async_args, "--startup-methods", "fork", "--output", str(tmp_path))
+    rows = ["--async-rows", "qprop", "qprop_async", "qprop_async_sb3_forward"]
+    run_script("speed.py", *args, *async_args, *rows, "--startup-methods", "fork", "--output", str(tmp_path))
     result = json.loads((tmp_path / "speed.json").read_text())
     assert "critic" not in result and "env_steps" not in result
     section = result["async"]
@@ -55,7 +56,8 @@ def test_speed_benchmark_async_critic(tmp_path: Path) -> None:
     assert section["startup_seconds"]["fork"] > 0
     (config,) = section["configs"]
     assert (config["vec_env"], config["n_envs"]) == ("dummy", 1)
-    assert set(config["rates"]) == {"trpo", "qprop", "qprop_async", "qprop_async_small"}
+    assert set(config["rates"]) == {"trpo", "qprop", "qprop_async", "qprop_async_sb3_forward"}
+    assert section["rows"] == ["qprop", "qprop_async", "qprop_async_sb3_forward"]
     assert all(len(rates) == 2 and min(rates) > 0 for rates in config["rates"].values())
     per_round = sorted(config["ratio_over_trpo_per_round"]["qprop_async"])
     assert math.isclose(config["ratio_over_trpo"]["qprop_async"], (per_round[0] + per_round[1]) / 2)
@@ -66,6 +68,7 @@ def test_speed_benchmark_async_critic(tmp_path: Path) -> None:
 
     markdown = (tmp_path / "speed.md").read_text()
     assert "| dummy x 1 | QProp, `async_critic=True` |" in markdown
+    assert "| dummy x 1 | QProp, `async_critic=True`, SB3's rollout forward |" in markdown
     assert "Start-up of the critic process" in markdown and "Load average" in markdown
 
 
