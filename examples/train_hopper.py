@@ -1,7 +1,8 @@
 """
 Train QProp (conservative, trust-region update) on Hopper-v5, evaluate it along the way and plot the learning curve.
 
-    python examples/train_hopper.py                     # 200k steps, about 5 minutes on one core
+    python examples/train_hopper.py                     # 200k steps, about 3 minutes on two cores
+    python examples/train_hopper.py --no-async-critic   # the critic in the main process (Algorithm 1's order)
     python examples/train_hopper.py --timesteps 1000000 --eta-mode standard
     python examples/train_hopper.py --nu auto           # hyperparams/qprop.yml's Hopper-v5 setting (biased)
 
@@ -33,6 +34,13 @@ def main() -> None:
         help="weight of the critic's deterministic gradient on replay states (0: the paper's Q-Prop; 'auto': chosen "
         "every iteration; any nu != 0 is biased, see docs/qprop.md)",
     )
+    parser.add_argument(
+        "--async-critic",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="train the critic in a process of its own while the next batch is collected (one batch of lag; it pays "
+        "with a second core, see docs/qprop.md)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-freq", type=int, default=10_000)
     parser.add_argument("--output", type=Path, default=Path("runs/hopper"))
@@ -62,6 +70,9 @@ def main() -> None:
         nu=args.nu,
         interpolate_log_std=args.nu == 0,
         replay_trust_region=args.nu != 0,
+        # with a second core the critic trains while the next batch is collected (docs/benchmarks/speed.md); CPU only
+        async_critic=args.async_critic,
+        device="cpu",
         seed=args.seed,
         verbose=1,
         tensorboard_log=str(args.output / "tb") if args.tensorboard else None,
