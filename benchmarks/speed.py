@@ -309,7 +309,8 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
                 **rate_summary(rates, "trpo"),
                 "critic_share": {name: statistics.median(values) for name, values in shares.items()},
                 "critic_share_per_round": shares,
-                "async_critic_stats": async_stats,
+                "async_critic_stats": async_stats,  # of the first asynchronous row
+                "async_critic_stats_row": asynchronous[0] if asynchronous else None,
             }
         )
     return {
@@ -569,6 +570,7 @@ def main() -> None:
     )
     parser.add_argument("--output", type=Path, default=Path("docs/benchmarks"))
     args = parser.parse_args()
+    args.async_rows = list(dict.fromkeys(args.async_rows))  # each row once, in the order given
     if args.only_async and not (args.async_critic or args.contention):
         parser.error("--only-async needs --async-critic or --contention")
     if not all(0.0 < duty <= 1.0 for duty in args.contention_duty) or len(set(args.contention_duty)) < len(

@@ -64,6 +64,7 @@ def test_speed_benchmark_async_critic(tmp_path: Path) -> None:
     for name in ("qprop_critic", "qprop_async_wait", "qprop_async_background"):
         assert all(0 < share < 1 for share in config["critic_share_per_round"][name]), name
     assert [stats["rounds"] for stats in config["async_critic_stats"]] == [2, 2]  # 400 steps: two rounds of 200
+    assert config["async_critic_stats_row"] == "qprop_async"
     assert len(result["load_average"]["start"]) == 3
 
     markdown = (tmp_path / "speed.md").read_text()

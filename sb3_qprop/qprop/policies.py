@@ -13,10 +13,10 @@ from torch import nn
 
 from sb3_qprop.common.critic import QNetwork
 
-__all__ = ["MlpPolicy", "QNetwork", "QPropPolicy"]
+__all__ = ["MlpPolicy", "QNetwork", "QPropPolicy"]  # QNetwork lives in common/critic.py; imported here as before
 
 #: log(sqrt(2 pi)), the constant of the Gaussian log-density, as torch.distributions.Normal.log_prob computes it
-_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))  # QNetwork lives in common/critic.py; imported here as before
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 
 
 class QPropPolicy(ActorCriticPolicy):
@@ -128,8 +128,8 @@ class QPropPolicy(ActorCriticPolicy):
         ``Normal`` object and checking its arguments, which took about a third of the call's time at batch size 1 or 2
         (``tests/test_policies.py`` checks the equality; docs/benchmarks/speed.md measures the time).
 
-        Other action distributions (gSDE) go through SB3's ``forward``, and so do non-finite means while torch's
-        argument checks are on (its default), so that its error still names the problem.
+        Other action distributions (gSDE) go through SB3's ``forward``, and so do a non-finite mean and a NaN or zero
+        sigma while torch's argument checks are on (its default), so that its error still names the problem.
         """
         if not isinstance(self.action_dist, DiagGaussianDistribution):
             return super().forward(obs, deterministic)
@@ -142,9 +142,9 @@ class QPropPolicy(ActorCriticPolicy):
             latent_vf = self.mlp_extractor.forward_critic(vf_features)
         values = self.value_net(latent_vf)
         mean = self.action_net(latent_pi)
-        if th.distributions.Distribution._validate_args and not bool(th.isfinite(mean).all()):
-            return super().forward(obs, deterministic)  # torch's ValueError for the non-finite mean
         std = th.ones_like(mean) * self.log_std.exp()  # DiagGaussianDistribution.proba_distribution
+        if th.distributions.Distribution._validate_args and not bool(th.isfinite(mean).all() & (std > 0).all()):
+            return super().forward(obs, deterministic)  # torch's ValueError: a non-finite mean, a NaN or zero sigma
         # Normal.rsample: loc + eps * scale, eps from torch.empty(...).normal_() (Normal.mode: loc)
         actions = mean if deterministic else mean + th.empty_like(mean).normal_() * std
         # Normal.log_prob, summed over the action dimensions (sum_independent_dims)
