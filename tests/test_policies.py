@@ -23,6 +23,13 @@ def _forward(policy, obs: th.Tensor, deterministic: bool, seed: int) -> tuple[th
         return (*policy(obs, deterministic), th.rand(1))
 
 
+def _assert_same_outputs(got: tuple[th.Tensor, ...], expected: tuple[th.Tensor, ...]) -> None:
+    """Actions, values, log-probabilities and the generator's next draw: equal bit for bit, with the same shapes."""
+    for name, first, second in zip(("actions", "values", "log_prob", "next draw"), got, expected, strict=True):
+        assert first.shape == second.shape, name
+        assert th.equal(first, second), name
+
+
 def _box_policy(action_shape: tuple[int, ...], **kwargs) -> QPropPolicy:
     observation_space = spaces.Box(-1.0, 1.0, (3,), dtype=np.float32)
     action_space = spaces.Box(-1.0, 1.0, action_shape, dtype=np.float32)
@@ -52,9 +59,7 @@ def test_forward_equals_sb3_forward(action_shape, policy_kwargs, deterministic):
         obs = th.randn(batch, 3)
         expected = _sb3_forward(policy, obs, deterministic, seed)
         got = _forward(policy, obs, deterministic, seed)
-        for name, first, second in zip(("actions", "values", "log_prob", "next draw"), got, expected, strict=True):
-            assert first.shape == second.shape, name
-            assert th.equal(first, second), name
+        _assert_same_outputs(got, expected)
         assert got[0].shape == (batch, *action_shape)
     # the sampled actions do move with the generator's state
     assert not th.equal(_forward(policy, obs, False, 3)[0], _forward(policy, obs, False, 4)[0])
@@ -65,8 +70,7 @@ def test_forward_in_qprop_rollouts():
     policy = QProp("MlpPolicy", "Pendulum-v1", n_steps=64, seed=0).policy
     policy.set_training_mode(False)
     obs = th.randn(2, 3)
-    for first, second in zip(_forward(policy, obs, False, 5), _sb3_forward(policy, obs, False, 5), strict=True):
-        assert th.equal(first, second)
+    _assert_same_outputs(_forward(policy, obs, False, 5), _sb3_forward(policy, obs, False, 5))
 
 
 def test_forward_with_gsde_is_sb3_forward():
@@ -74,8 +78,7 @@ def test_forward_with_gsde_is_sb3_forward():
     policy = _box_policy((2,), use_sde=True)
     policy.reset_noise()
     obs = th.randn(4, 3)
-    for first, second in zip(_forward(policy, obs, False, 0), _sb3_forward(policy, obs, False, 0), strict=True):
-        assert th.equal(first, second)
+    _assert_same_outputs(_forward(policy, obs, False, 0), _sb3_forward(policy, obs, False, 0))
 
 
 @pytest.mark.parametrize(
