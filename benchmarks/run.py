@@ -12,7 +12,14 @@ deterministic episodes on a separate eval env), into its own folder ``RESULTS/ru
         result.json                   written last, only after a successful run (see ``collect_result``)
 
 Resumable: a run whose ``result.json`` exists is skipped, a run folder without it (interrupted or failed) is deleted
-and the run redone from scratch, so a partial run is never read.
+and the run redone from scratch, so a partial run is never read. With ``--record DIR`` every finished run's
+``result.json`` is also copied to ``DIR/<name>.json``, and a run recorded there counts as done: a grid that spans
+several machines or sessions keeps its finished runs in a folder that is committed, while the rl-zoo3 folders
+(models, logs) stay in the git-ignored results folder.
+
+Many machines: ``--shard K/N`` runs only the runs ``i`` of the grid (in launch order, counted from 0) with
+``i % N == K - 1``; give each machine its own ``--results`` (and ``--record``) folder, and pass all the folders to
+``analyze.py --results``.
 
 Example (the main comparison)::
 
@@ -123,6 +130,26 @@ def merge_hyperparams(*groups: list[str]) -> list[str]:
     return list(merged.values())
 
 
+def parse_shard(text: str) -> tuple[int, int]:
+    """
+    :param text: ``K/N`` with ``1 <= K <= N``
+    :return: ``(K, N)``
+    """
+    index, sep, count = text.partition("/")
+    try:
+        k, n = int(index), int(count)
+    except ValueError:
+        k = n = 0
+    if not sep or not 1 <= k <= n:
+        raise ValueError(f"--shard {text!r}: expected K/N with 1 <= K <= N, e.g. 2/4")
+    return k, n
+
+
+def shard(runs: list[RunSpec], k: int, n: int) -> list[RunSpec]:
+    """:return: the runs ``i`` (launch order, from 0) with ``i % n == k - 1``: shard ``k`` of ``n``"""
+    return [run for i, run in enumerate(runs) if i % n == k - 1]
+
+
 def build_grid(args: argparse.Namespace) -> list[RunSpec]:
     """
     :param args: parsed command line
@@ -148,6 +175,8 @@ def build_grid(args: argparse.Namespace) -> list[RunSpec]:
     duplicates = sorted({name for name in names if names.count(name) > 1})
     if duplicates:
         raise ValueError(f"duplicate run names: {duplicates}")
+    if args.shard:
+        runs = shard(runs, *parse_shard(args.shard))
     return runs
 
 
@@ -270,7 +299,13 @@ def read_monitor(log_dir: Path) -> tuple[dict[str, list], int]:
 
 
 def collect_result(
-    run: RunSpec, run_dir: Path, command: list[str], args: argparse.Namespace, wall_time: float, started_at: str
+    run: RunSpec,
+    run_dir: Path,
+    command: list[str],
+    args: argparse.Namespace,
+    wall_time: float,
+    started_at: str,
+    cpu_time: float | None = None,
 ) -> dict[str, Any]:
     """
     Read a finished run's rl-zoo3 outputs into the contents of its ``result.json``.
@@ -313,6 +348,8 @@ def collect_result(
         },
         "train_episodes": episodes,
         "wall_time_s": wall_time,
+        # user + system CPU seconds of the zoo process and the processes it waited for (a critic process included)
+        "cpu_time_s": cpu_time,
         "started_at": started_at,
         "finished_at": datetime.datetime.now().isoformat(timespec="seconds"),
         "command": shlex.join(command),
@@ -326,11 +363,14 @@ def collect_result(
     }
 
 
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file, then rename)."""
+def write_json(path: Path, data: dict[str, Any], compact: bool = False) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file, then rename); ``compact``: no whitespace (records)."""
     tmp = path.with_name(path.name + ".tmp")
     with tmp.open("w") as file:
-        json.dump(data, file, indent=1)
+        if compact:
+            json.dump(data, file, separators=(",", ":"))
+        else:
+            json.dump(data, file, indent=1)
     os.replace(tmp, path)
 
 
@@ -345,6 +385,24 @@ class Running:
     start: float
     started_at: str
     files: list[Any]
+    #: user + system CPU seconds (``os.wait4``'s rusage), set when the process has been reaped
+    cpu_time: float | None = None
+
+
+def reap(running: Running) -> bool:
+    """
+    Reap ``running``'s process if it has exited, recording its exit code and CPU time.
+
+    :return: whether it has exited
+    """
+    if running.process.returncode is not None:
+        return True
+    pid, status, usage = os.wait4(running.process.pid, os.WNOHANG)
+    if pid == 0:
+        return False
+    running.process.returncode = os.waitstatus_to_exitcode(status)
+    running.cpu_time = usage.ru_utime + usage.ru_stime
+    return True
 
 
 def last_eval_step(run_dir: Path) -> str:
@@ -387,15 +445,21 @@ def finish(running: Running, args: argparse.Namespace) -> dict[str, Any] | None:
             print(f"    {line}", flush=True)
         return None
     try:
-        result = collect_result(running.run, running.run_dir, running.command, args, wall_time, running.started_at)
+        result = collect_result(
+            running.run, running.run_dir, running.command, args, wall_time, running.started_at, running.cpu_time
+        )
     except Exception as error:
         log(f"FAILED {name}: could not read its outputs: {error!r}")
         return None
     write_json(running.run_dir / "result.json", result)
+    if args.record is not None:
+        args.record.mkdir(parents=True, exist_ok=True)
+        write_json(args.record / f"{name}.json", result, compact=True)
     returns = result["eval"]["mean_returns"]
     final = np.mean(returns[-3:]) if returns else float("nan")
+    cpu = f" ({running.cpu_time:.0f} CPU s)" if running.cpu_time is not None else ""
     log(
-        f"done {name} in {wall_time:.0f} s: {len(returns)} evals, max eval {max(returns, default=float('nan')):.1f}, "
+        f"done {name} in {wall_time:.0f} s{cpu}: {len(returns)} evals, max eval {max(returns, default=float('nan')):.1f}, "
         f"final (last 3) {final:.1f}, {len(result['train_episodes']['returns'])} training episodes"
     )
     return result
@@ -457,6 +521,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--device", default="cpu", help="PyTorch device of the runs")
     parser.add_argument("--heartbeat", type=float, default=600.0, help="seconds between status lines of running runs")
+    parser.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        help="also copy each finished run's result.json to RECORD/<name>.json; a run recorded there counts as done",
+    )
+    parser.add_argument("--shard", default=None, metavar="K/N", help="run only shard K of N of the grid (see above)")
     parser.add_argument("--dry-run", action="store_true", help="print the runs and their commands, run nothing")
     args = parser.parse_args(argv)
 
@@ -482,8 +553,9 @@ def main(argv: list[str] | None = None) -> int:
     n_skipped = 0
     for run in runs:
         run_dir = runs_dir / run.name
-        if (run_dir / "result.json").is_file():
-            check_existing(run, run_dir / "result.json", args)
+        recorded = args.record / f"{run.name}.json" if args.record is not None else None
+        if (run_dir / "result.json").is_file() or (recorded is not None and recorded.is_file()):
+            check_existing(run, run_dir / "result.json" if (run_dir / "result.json").is_file() else recorded, args)
             n_skipped += 1
             continue
         if run_dir.exists():
@@ -507,7 +579,7 @@ def main(argv: list[str] | None = None) -> int:
                 running.append(launch(run, runs_dir / run.name, args))
                 log(f"start {run.name} ({n_done + n_failed + len(running)}/{total})")
             time.sleep(0.2)
-            for item in [item for item in running if item.process.poll() is not None]:
+            for item in [item for item in running if reap(item)]:
                 running.remove(item)
                 if finish(item, args) is None:
                     n_failed += 1

@@ -189,3 +189,37 @@ def test_rerunnable_commands() -> None:
         "# Benchmark\n\nRunner commands:\n\n```\n"
         "python benchmarks/run.py --seeds 0 --results /tmp/results\n" + expected + "\n```\n"
     )
+
+
+def load_run():
+    """:return: benchmarks/run.py as a module"""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec = importlib.util.spec_from_file_location("run_benchmarks", ROOT / "benchmarks" / "run.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_shards_partition_the_grid() -> None:
+    run = load_run()
+    grid = [run.RunSpec("trpo", f"Env{i}-v5", seed) for seed in range(3) for i in range(7)]
+    shards = [run.shard(grid, k, 4) for k in range(1, 5)]
+    assert sorted((r.name for part in shards for r in part)) == sorted(r.name for r in grid)
+    assert [len(part) for part in shards] == [6, 5, 5, 5]
+    assert shards[1][0] is grid[1]
+    for bad in ("0/4", "5/4", "2", "a/b", "1/0"):
+        with pytest.raises(ValueError, match="--shard"):
+            run.parse_shard(bad)
+
+
+def test_record_counts_as_done(tmp_path: Path) -> None:
+    """--record copies each result (with its CPU time); a fresh results folder with the same record reruns nothing."""
+    record = tmp_path / "record"
+    args = [*RUN_ARGS[: RUN_ARGS.index("--variants")], "--algos", "trpo", "--hyperparams", "trpo/n_steps:256"]
+    run_script("run.py", *args, "--results", str(tmp_path / "first"), "--record", str(record))
+    recorded = json.loads((record / f"trpo_{ENV_ID}_s0.json").read_text())
+    assert recorded["cpu_time_s"] > 0
+    assert recorded["eval"]["timesteps"] == [500, 1000, 1500]
+    process = run_script("run.py", *args, "--results", str(tmp_path / "second"), "--record", str(record))
+    assert "1 done before, 0 to run" in process.stdout
+    assert not (tmp_path / "second" / "runs" / f"trpo_{ENV_ID}_s0").exists()
