@@ -204,7 +204,7 @@ def test_shards_partition_the_grid() -> None:
     run = load_run()
     grid = [run.RunSpec("trpo", f"Env{i}-v5", seed) for seed in range(3) for i in range(7)]
     shards = [run.shard(grid, k, 4) for k in range(1, 5)]
-    assert sorted((r.name for part in shards for r in part)) == sorted(r.name for r in grid)
+    assert sorted(r.name for part in shards for r in part) == sorted(r.name for r in grid)
     assert [len(part) for part in shards] == [6, 5, 5, 5]
     assert shards[1][0] is grid[1]
     for bad in ("0/4", "5/4", "2", "a/b", "1/0"):
