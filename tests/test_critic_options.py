@@ -4,10 +4,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
 from torch.nn import functional as F
 
 from sb3_qprop import QProp
 from sb3_qprop.common.critic import QNetwork, ensemble_critic_update, polyak_lerp_
+from sb3_qprop.common.critic_training import train_critic
 from sb3_qprop.common.fast_critic import FusedCriticTrainer, supports_fused_update
 
 
@@ -57,6 +59,22 @@ def test_target_policy_noise_is_clipped_and_scaled():
     assert abs(noise.mean().item()) < 0.01
     # away from the clip, a Gaussian of std 0.2 * 2: compare the fraction within one std
     assert np.isclose((noise.abs() < 0.4).float().mean().item(), 0.6827, atol=0.01)
+
+
+def test_critic_round_with_smoothing_makes_its_tensors_on_the_critics_device():
+    """
+    A critic round with twin critics and target smoothing on torch's "meta" device: a tensor made on the CPU (where
+    a CUDA run would fail) raises "not on the expected device". Every operation runs on meta up to the first value
+    read back to Python (the round's loss), which meta tensors cannot give: that is where the round must stop.
+    """
+    model = QProp("MlpPolicy", "Pendulum-v1", n_steps=64, target_policy_noise=0.2, policy_kwargs=dict(n_critics=2), seed=0)
+    policy = model.policy.to("meta")
+    optimizer = th.optim.Adam([param for qf in policy.q_networks() for param in qf.parameters()], foreach=False)
+    replay_buffer = ReplayBuffer(100, model.observation_space, model.action_space, device="meta")
+    for _ in range(50):
+        replay_buffer.add(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 1)), np.zeros(1), np.zeros(1), [{}])
+    with pytest.raises(RuntimeError, match="item\\(\\) cannot be called on meta tensors"):
+        train_critic(policy, optimizer, replay_buffer, None, model._critic_settings(), 4, False, 0)
 
 
 @pytest.mark.parametrize(

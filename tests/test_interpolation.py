@@ -245,11 +245,54 @@ def test_auto_nu_on_the_bandit(interpolate_log_std):
         (dict(nu_horizon=0.0), "nu_horizon"),
         (dict(nu_metric="natural"), "nu_metric"),
         (dict(nu_metric="fisher", policy_update="adam"), "nu_metric='fisher'"),
+        (dict(nu="auto", off_policy_batch_size=7), "off_policy_batch_size must be at least 8"),
+        (dict(nu="auto", n_steps=7), "n_steps \\* n_envs must be at least 8"),
     ],
 )
 def test_bad_interpolation_parameters(kwargs, message):
     with pytest.raises(ValueError, match=message):
         QProp("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+@pytest.mark.parametrize("off_policy_window", [None, 32])
+def test_replay_states_leave_out_the_current_batch(monkeypatch, off_policy_window):
+    """
+    train() draws the replay states from the batches before the current one: with the current batch in both the
+    on-policy and the off-policy term, nu="auto"'s cross moment would count it twice. While the buffer holds the
+    current batch only, no state is drawn and nu is 0.
+    """
+    drawn = []
+    replay_observations = QProp._replay_observations
+
+    def spy(model: QProp, exclude_rows: int = 0) -> th.Tensor | None:
+        states = replay_observations(model, exclude_rows)
+        batch = model.rollout_buffer.observations.reshape(-1, *model.observation_space.shape)
+        drawn.append((states, th.as_tensor(batch), model.replay_buffer.observations[: model.replay_buffer.size()]))
+        return states
+
+    monkeypatch.setattr(QProp, "_replay_observations", spy)
+    model = QProp(
+        "MlpPolicy",
+        "Pendulum-v1",
+        n_steps=64,
+        learning_starts=64,
+        nu="auto",
+        off_policy_batch_size=256,
+        off_policy_window=off_policy_window,
+        seed=0,
+    )
+    model.learn(4 * 64)
+    assert len(drawn) == 4  # one draw per iteration, the critic trained from the first on
+    first, *rest = drawn
+    assert first[0] is None  # the buffer held the first batch only
+    for states, batch, buffer in rest:
+        assert states is not None and len(states) == 256
+        is_batch_state = (states[:, None, :] == batch[None, :, :]).all(dim=2).any(dim=1)
+        assert not bool(is_batch_state.any())
+        older = th.as_tensor(buffer[:-64].reshape(-1, 3))
+        if off_policy_window is not None:
+            older = older[-off_policy_window:]
+        assert bool((states[:, None, :] == older[None, :, :]).all(dim=2).any(dim=1).all())
 
 
 def test_nu_needs_replay_states():

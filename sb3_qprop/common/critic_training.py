@@ -59,7 +59,8 @@ class CriticSettings:
 
 def target_policy_noise(actions: th.Tensor, settings: CriticSettings) -> th.Tensor:
     """TD3's target policy smoothing: clip(N(0, sigma), -c, c), in units of the action space's half-range."""
-    low, high = (th.as_tensor(bound, dtype=actions.dtype) for bound in (settings.action_low, settings.action_high))
+    bounds = (settings.action_low, settings.action_high)
+    low, high = (th.as_tensor(bound, dtype=actions.dtype, device=actions.device) for bound in bounds)
     clip = settings.target_noise_clip
     noise = (th.randn_like(actions) * settings.target_policy_noise).clamp(-clip, clip)
     return noise * (high - low) / 2

@@ -175,11 +175,11 @@ def batched_conjugate_gradient(
             break
         product = matrix_product(direction)
         curvature = (direction * product).sum(dim=1)
-        alpha = th.where(active, residual_sq / curvature.clamp_min(1e-30), th.zeros(()))
+        alpha = th.where(active, residual_sq / curvature.clamp_min(1e-30), residual_sq.new_zeros(()))
         solution = solution + alpha[:, None] * direction
         residual = residual - alpha[:, None] * product
         new_residual_sq = residual.square().sum(dim=1)
-        beta = th.where(active, new_residual_sq / residual_sq.clamp_min(1e-30), th.zeros(()))
+        beta = th.where(active, new_residual_sq / residual_sq.clamp_min(1e-30), residual_sq.new_zeros(()))
         direction = residual + beta[:, None] * direction
         residual_sq = new_residual_sq
     return solution

@@ -338,6 +338,11 @@ class QProp(OnPolicyAlgorithm):
                 "normalize_advantage needs n_steps * n_envs > 1 to compute a standard deviation, "
                 f"got n_steps={self.n_steps} and n_envs={self.env.num_envs}"
             )
+        if self.env is not None and self.nu == "auto" and self.n_steps * self.env.num_envs < AUTO_NU_SEGMENTS:
+            raise ValueError(
+                f"nu='auto' splits the batch into {AUTO_NU_SEGMENTS} time segments: n_steps * n_envs must be at least "
+                f"{AUTO_NU_SEGMENTS}, got n_steps={self.n_steps} and n_envs={self.env.num_envs}"
+            )
 
         if _init_setup_model:
             self._setup_model()
@@ -395,6 +400,12 @@ class QProp(OnPolicyAlgorithm):
             )
         if not _is_count(self.off_policy_batch_size):
             raise ValueError(f"off_policy_batch_size must be an integer >= 1, got {self.off_policy_batch_size!r}")
+        if self.nu == "auto" and self.off_policy_batch_size < AUTO_NU_SEGMENTS:
+            # an empty group of replay states would give a zero gradient, shrinking g_off and inflating its variance
+            raise ValueError(
+                f"nu='auto' splits the replay states into {AUTO_NU_SEGMENTS} groups: off_policy_batch_size must be at "
+                f"least {AUTO_NU_SEGMENTS}, got {self.off_policy_batch_size}"
+            )
         if not (self.off_policy_window is None or _is_count(self.off_policy_window)):
             raise ValueError(f"off_policy_window must be an integer >= 1, got {self.off_policy_window!r}")
         if self.qf_batch_size > self.buffer_size:
@@ -756,17 +767,28 @@ class QProp(OnPolicyAlgorithm):
         """c * mean_replay[Q_w(s, mu_theta(s))], whose gradient is the off-policy term of Eq. 17 (times c)"""
         return analytic_scale * self.policy.qf(replay_observations, self.policy.mean_actions(replay_observations)).mean()
 
-    def _replay_observations(self) -> th.Tensor:
+    def _replay_observations(self, exclude_rows: int = 0) -> th.Tensor | None:
         """
         ``off_policy_batch_size`` states from the replay buffer, normalised with the current VecNormalize statistics:
-        from the whole buffer, or from its ``off_policy_window`` most recent transitions.
+        from the whole buffer, or from its ``off_policy_window`` most recent transitions, in either case before the
+        ``exclude_rows`` most recent rows (of ``n_envs`` transitions each).
+
+        ``train()`` excludes the current batch (its ``n_steps`` rows): its states are those of the on-policy term,
+        whose analytic part is the same function of the state as the off-policy term's, so with them in both, the
+        cross moment B of nu="auto" would count the batch twice and overstate how well the critic agrees with it.
+
+        :param exclude_rows: the most recent rows to leave out
+        :return: the states, or None where the buffer holds no row before the excluded ones
         """
         assert self.replay_buffer is not None
         buffer, env = self.replay_buffer, self._vec_normalize_env
-        if self.off_policy_window is None:
-            return buffer.sample(self.off_policy_batch_size, env=env).observations.float()
-        rows = min(buffer.size(), max(1, self.off_policy_window // self.n_envs))
-        indices = (buffer.pos - 1 - np.random.randint(0, rows, size=self.off_policy_batch_size)) % buffer.buffer_size
+        rows = buffer.size() - exclude_rows
+        if self.off_policy_window is not None:
+            rows = min(rows, max(1, self.off_policy_window // self.n_envs))
+        if rows <= 0:
+            return None
+        steps_back = exclude_rows + np.random.randint(0, rows, size=self.off_policy_batch_size)
+        indices = (buffer.pos - 1 - steps_back) % buffer.buffer_size
         return buffer._get_samples(indices, env=env).observations.float()
 
     def _interpolation_weight(
@@ -799,7 +821,7 @@ class QProp(OnPolicyAlgorithm):
             ]
         )
         on_policy, off_policy = [], []
-        segments = th.arange(len(signal)).tensor_split(n_segments)
+        segments = th.arange(len(signal), device=signal.device).tensor_split(n_segments)
         for segment, replay_group in zip(segments, replay_observations.tensor_split(n_segments), strict=True):
             objective, _ = self._surrogate(
                 rollout_data.observations[segment],
@@ -1068,7 +1090,9 @@ class QProp(OnPolicyAlgorithm):
         # the off-policy term (Eq. 17) once the critic is trained; nu = 0 draws nothing from the replay buffer
         nu, replay_observations = 0.0, None
         if self.nu != 0 and self._n_qf_updates > 0:
-            replay_observations = self._replay_observations()
+            # states of the batches before this one (None while the buffer holds this batch only)
+            replay_observations = self._replay_observations(exclude_rows=self.n_steps)
+        if replay_observations is not None:
             fisher_states = None  # nu_metric="fisher" (TRPO only): the states whose KL the step bounds
             if self._nu_metric() == "fisher":
                 fisher_states = [observations] + ([replay_observations] if self.replay_trust_region else [])
