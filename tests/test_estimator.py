@@ -39,7 +39,7 @@ def sample_gradients(model: QProp, n: int = N_BATCHES) -> np.ndarray:
     return np.stack([th.cat([g.flatten() for g in model.estimate_policy_gradient().values()]).numpy() for _ in range(n)])
 
 
-@pytest.mark.parametrize("eta_mode", ["standard", "none"])
+@pytest.mark.parametrize("eta_mode", ["standard", "optimal", "none"])
 def test_unbiased_with_arbitrary_critic(eta_mode):
     """Mean of the estimate over many batches = true gradient, for an untrained critic and value function (z-test)."""
     model = _make_model(eta_mode)
@@ -88,11 +88,16 @@ def test_variance_reduction_with_fitted_critic():
     assert th.nn.functional.cosine_similarity(action_gradient, true_action_gradient).item() > 0.95
 
     variances = {}
-    for eta_mode in ("none", "standard", "conservative"):
+    for eta_mode in ("none", "standard", "conservative", "optimal"):
         model.eta_mode = eta_mode
         variances[eta_mode] = sample_gradients(model, 100).var(axis=0).sum()
     assert variances["standard"] < 0.25 * variances["none"], variances
     assert variances["conservative"] < 0.75 * variances["none"], variances
+    # the cross-fitted eta* finds the critic useful (near 1) and is at most as noisy as both ends (10% tolerance)
+    assert variances["optimal"] < 1.1 * min(variances["standard"], variances["none"]), variances
+    data = model._time_ordered()
+    eta, *_ = model._policy_batch(data.observations, data.actions, data.advantages, "optimal")
+    assert 0.7 < eta.mean().item() <= 1.0, eta
 
 
 def test_estimators_on_the_same_batch():

@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import torch as th
 
-ETA_MODES = ("standard", "conservative", "aggressive", "none")
+ETA_MODES = ("standard", "conservative", "aggressive", "optimal", "none")
 
 
 def taylor_advantage(action_gradient: th.Tensor, actions: th.Tensor, mean_actions: th.Tensor) -> th.Tensor:
@@ -37,7 +37,8 @@ def control_variate_weights(advantages: th.Tensor, taylor_advantages: th.Tensor,
     - ``none``: eta = 0 (no control variate: the plain GAE policy gradient)
 
     The adaptive rules depend on the sampled action through cov_t, so conservative and aggressive
-    Q-Prop are not exactly unbiased; only ``standard`` (and ``none``) are.
+    Q-Prop are not exactly unbiased; only ``standard`` (and ``none``) are. ``optimal`` needs the folds of
+    the batch: see :func:`cross_fitted_eta`.
 
     :return: eta, same shape as ``advantages``
     """
@@ -50,7 +51,70 @@ def control_variate_weights(advantages: th.Tensor, taylor_advantages: th.Tensor,
         return (covariance > 0).to(advantages.dtype)
     if eta_mode == "aggressive":
         return th.sign(covariance)
+    if eta_mode == "optimal":
+        raise ValueError("eta_mode 'optimal' is cross-fitted over the folds of a batch: use cross_fitted_eta")
     raise ValueError(f"Unknown eta_mode {eta_mode!r}, expected one of {ETA_MODES}")
+
+
+class CrossFittedEta(NamedTuple):
+    """The cross-fitted coefficients: one per fold, and each sample's (its fold's)."""
+
+    per_sample: th.Tensor
+    per_fold: th.Tensor
+
+
+def fold_index(n_samples: int, n_folds: int, device: th.device | str | None = None) -> th.Tensor:
+    """
+    :return: the fold of each of ``n_samples`` consecutive samples, in ``n_folds`` contiguous folds of sizes as
+        ``tensor_split`` makes them (the first ``n_samples % n_folds`` folds one sample longer)
+    """
+    counts = th.full((n_folds,), n_samples // n_folds, dtype=th.long, device=device)
+    counts[: n_samples % n_folds] += 1
+    return th.repeat_interleave(th.arange(n_folds, device=device), counts)
+
+
+def cross_fitted_eta(
+    advantages: th.Tensor,
+    taylor_advantages: th.Tensor,
+    n_folds: int,
+    weights: th.Tensor | None = None,
+) -> CrossFittedEta:
+    """
+    The variance-optimal control-variate coefficient, cross-fitted (``eta_mode="optimal"``).
+
+    With the likelihood-ratio term per sample s_t (A_hat_t - eta A_bar_t), s_t the score grad log pi(a_t|s_t),
+    and the analytic term restoring the mean, the trace of the estimator's covariance is smallest (the analytic
+    term's own variance, which comes from the states only, left aside) at
+
+        eta* = E[|s|^2 A_hat A_bar] / E[|s|^2 A_bar^2]      (``weights`` = |s_t|^2: the gradient level)
+        eta* ~ E[A_hat A_bar] / E[A_bar^2]                  (``weights`` = None: the advantage level)
+
+    (E[A_bar | s] = 0, so E[A_hat A_bar] / E[A_bar^2] is Cov / Var.) Each fold's eta* is estimated on the other
+    folds only and clipped to [0, 1]: given the policy, the critic and the value function, it is independent of
+    its fold's samples, so E[s (A_hat - eta*_k A_bar)] + eta*_k E[analytic term] = E[s A_hat] on every fold and the
+    estimator is unbiased for any critic, as eta = 1 is. A critic whose A_bar does not track A_hat gets eta* near 0
+    (the plain policy gradient), an exact one eta* near 1. A fold whose other folds have sum(w A_bar^2) = 0 gets 0.
+
+    :param advantages: A_hat, in the batch's time order (so that contiguous folds are time segments)
+    :param taylor_advantages: A_bar, same order
+    :param n_folds: number of contiguous folds (at least 2)
+    :param weights: per-sample weights w_t >= 0 (|s_t|^2 for the gradient level), or None for 1
+    :return: eta per sample (its fold's eta*) and per fold
+    """
+    if n_folds < 2:
+        raise ValueError(f"cross-fitting needs at least 2 folds, got {n_folds}")
+    if len(advantages) < n_folds:
+        raise ValueError(f"cross-fitting needs at least one sample per fold: {len(advantages)} samples, {n_folds} folds")
+    folds = fold_index(len(advantages), n_folds, advantages.device)
+    weighted_taylor = taylor_advantages if weights is None else weights * taylor_advantages
+    zeros = advantages.new_zeros(n_folds)
+    numerators = zeros.index_add(0, folds, weighted_taylor * advantages)
+    denominators = zeros.index_add(0, folds, weighted_taylor * taylor_advantages)
+    # each fold from the others: the sums over all folds minus its own
+    numerator, denominator = numerators.sum() - numerators, denominators.sum() - denominators
+    per_fold = th.where(denominator > 0, numerator / denominator.clamp_min(th.finfo(denominator.dtype).tiny), zeros)
+    per_fold = per_fold.clamp(0.0, 1.0)
+    return CrossFittedEta(per_fold[folds], per_fold)
 
 
 class LearningSignal(NamedTuple):

@@ -30,6 +30,8 @@ from sb3_qprop.common.control_variate import (
     ETA_MODES,
     control_variate_stats,
     control_variate_weights,
+    cross_fitted_eta,
+    fold_index,
     learning_signal,
     taylor_advantage,
 )
@@ -56,6 +58,8 @@ AUTO_NU_DECAY = 0.9
 AUTO_NU_CONFIDENCE = 2.0
 #: nu_metric="fisher": states of each set (batch, replay) on which the metric's Fisher is estimated, evenly spaced
 AUTO_NU_FISHER_STATES = 1024
+#: eta_mode="optimal": contiguous time segments of the batch, each fold's eta* estimated on the others
+OPTIMAL_ETA_FOLDS = 8
 
 
 class QProp(OnPolicyAlgorithm):
@@ -94,9 +98,11 @@ class QProp(OnPolicyAlgorithm):
     :param gae_lambda: GAE lambda (paper: 0.97)
     :param eta_mode: Control variate variant: ``"conservative"`` (eta = 1[A_hat A_bar > 0], the paper's
         recommended variant), ``"aggressive"`` (eta = sign(A_hat A_bar)), ``"standard"`` (eta = 1, unbiased for
-        any critic) or ``"none"`` (no control variate: TRPO-GAE / VPG-GAE through the same code, for ablations).
-        The adaptive variants choose eta from a single-sample covariance that depends on the action, so they are
-        not exactly unbiased.
+        any critic), ``"optimal"`` (one variance-optimal eta* = Cov(A_hat, A_bar) / Var(A_bar) in [0, 1] per fold of
+        the batch, cross-fitted: each fold's from the other folds, so unbiased for any critic; about 0 for a critic
+        that does not help, about 1 for an exact one) or ``"none"`` (no control variate: TRPO-GAE / VPG-GAE through
+        the same code, for ablations). The adaptive variants choose eta from a single-sample covariance that depends
+        on the action, so they are not exactly unbiased.
     :param policy_update: ``"trpo"`` (natural gradient by conjugate gradient, step to the KL bound, backtracking line
         search on the full surrogate) or ``"adam"`` (``policy_gradient_steps`` Adam steps on the same surrogate)
     :param target_kl: KL bound of the trust region (paper: 0.01); for ``"adam"``, further steps stop once it is exceeded
@@ -342,6 +348,11 @@ class QProp(OnPolicyAlgorithm):
             raise ValueError(
                 f"nu='auto' splits the batch into {AUTO_NU_SEGMENTS} time segments: n_steps * n_envs must be at least "
                 f"{AUTO_NU_SEGMENTS}, got n_steps={self.n_steps} and n_envs={self.env.num_envs}"
+            )
+        if self.env is not None and self.eta_mode == "optimal" and self.n_steps * self.env.num_envs < OPTIMAL_ETA_FOLDS:
+            raise ValueError(
+                f"eta_mode='optimal' cross-fits over {OPTIMAL_ETA_FOLDS} folds of the batch: n_steps * n_envs must be at "
+                f"least {OPTIMAL_ETA_FOLDS}, got n_steps={self.n_steps} and n_envs={self.env.num_envs}"
             )
 
         if _init_setup_model:
@@ -709,7 +720,8 @@ class QProp(OnPolicyAlgorithm):
         self, observations: th.Tensor, actions: th.Tensor, advantages: th.Tensor, eta_mode: str
     ) -> tuple[th.Tensor, th.Tensor, float, th.Tensor]:
         """
-        A_bar (Eq. 8) from the current critic, eta (Section 3.2) and the learning signal l with the analytic scale c.
+        A_bar (Eq. 8) from the current critic, eta (Section 3.2; for ``"optimal"`` cross-fitted over
+        ``OPTIMAL_ETA_FOLDS`` contiguous folds of the batch) and the learning signal l with the analytic scale c.
 
         :return: (eta, learning signal, analytic scale, A_bar)
         """
@@ -721,7 +733,10 @@ class QProp(OnPolicyAlgorithm):
             mean_actions.requires_grad_(True)
             action_gradient = th.autograd.grad(self.policy.qf(observations, mean_actions).sum(), mean_actions)[0]
             taylor_adv = taylor_advantage(action_gradient, actions, mean_actions.detach())
-        eta = control_variate_weights(advantages, taylor_adv, eta_mode)
+        if eta_mode == "optimal":  # the batch is in time order (_time_ordered), so the folds are time segments
+            eta = cross_fitted_eta(advantages, taylor_adv, OPTIMAL_ETA_FOLDS).per_sample
+        else:
+            eta = control_variate_weights(advantages, taylor_adv, eta_mode)
         signal, scale = learning_signal(
             advantages, taylor_adv, eta, self.normalize_advantage, consistent_scaling=self.analytic_scaling == "consistent"
         )
@@ -1045,6 +1060,13 @@ class QProp(OnPolicyAlgorithm):
                 break
         return kl_div
 
+    def _time_ordered(self) -> RolloutBufferSamples:
+        """
+        The whole batch in the rollout buffer's env-major order (after ``get()``), in which contiguous slices are time
+        segments of one env: the segments of nu="auto" and the folds of eta_mode="optimal".
+        """
+        return self.rollout_buffer._get_samples(np.arange(self.rollout_buffer.buffer_size * self.n_envs))
+
     def _use_control_variate(self) -> bool:
         return self.eta_mode != "none" and self._n_qf_updates > 0
 
@@ -1079,12 +1101,11 @@ class QProp(OnPolicyAlgorithm):
 
         # 2. Policy step on the full batch.
         rollout_data = next(self.rollout_buffer.get(batch_size=None))
-        if self.nu == "auto" and self._n_qf_updates > 0:
-            # the batch in the buffer's env-major order, so that contiguous slices are time segments
-            rollout_data = self.rollout_buffer._get_samples(np.arange(self.rollout_buffer.buffer_size * self.n_envs))
+        eta_mode = self.eta_mode if self._use_control_variate() else "none"
+        if (self.nu == "auto" and self._n_qf_updates > 0) or eta_mode == "optimal":
+            rollout_data = self._time_ordered()
         observations, actions = rollout_data.observations, rollout_data.actions
         advantages = rollout_data.advantages
-        eta_mode = self.eta_mode if self._use_control_variate() else "none"
         eta, signal, scale, taylor_adv = self._policy_batch(observations, actions, advantages, eta_mode)
         actor_params = [param for _, param in self.policy.actor_named_parameters()]
         # the off-policy term (Eq. 17) once the critic is trained; nu = 0 draws nothing from the replay buffer
@@ -1139,6 +1160,11 @@ class QProp(OnPolicyAlgorithm):
 
         self._n_updates += 1
         stats = control_variate_stats(advantages, taylor_adv, eta)
+        if eta_mode == "optimal":
+            folds = fold_index(len(eta), OPTIMAL_ETA_FOLDS, eta.device)
+            per_fold = eta.new_zeros(OPTIMAL_ETA_FOLDS).index_add(0, folds, eta) / th.bincount(folds)
+            self.logger.record("train/eta_optimal_mean", per_fold.mean().item())
+            self.logger.record("train/eta_optimal_std", per_fold.std().item())
         self.logger.record("train/eta_active_fraction", stats.active_fraction)
         self.logger.record("train/corr_adv_taylor", stats.correlation)
         self.logger.record("train/cv_variance_ratio", stats.variance_ratio)
@@ -1166,8 +1192,8 @@ class QProp(OnPolicyAlgorithm):
         (``ep_info_buffer``, ``ep_success_buffer``) and VecNormalize statistics are frozen meanwhile.
         Only the environments advance.
 
-        :param eta_mode: the estimator (``"standard"``, ``"conservative"``, ``"aggressive"`` or ``"none"``);
-            default: the model's ``eta_mode``
+        :param eta_mode: the estimator (``"standard"``, ``"conservative"``, ``"aggressive"``, ``"optimal"`` or
+            ``"none"``); default: the model's ``eta_mode``
         :param new_batch: collect a fresh batch; ``False`` reuses the batch of the previous call (and its replay
             states), so that several estimators can be compared on the same data
         :param nu: weight of the off-policy term (Eq. 17) on ``off_policy_batch_size`` fresh replay states;
@@ -1223,6 +1249,8 @@ class QProp(OnPolicyAlgorithm):
             if replay_observations is None:
                 replay_observations = self._estimate_replay_observations = self._replay_observations()
         rollout_data = next(self.rollout_buffer.get(batch_size=None))
+        if eta_mode == "optimal":
+            rollout_data = self._time_ordered()
         eta, signal, scale, _ = self._policy_batch(
             rollout_data.observations, rollout_data.actions, rollout_data.advantages, eta_mode
         )
