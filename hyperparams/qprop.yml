@@ -6,13 +6,20 @@
 # fraction), trust-region update. The network sizes are QProp's defaults, also the paper's: policy mean 100-50-25
 # tanh, critic Q_w 100-100 ReLU with the action joined after the first layer.
 #
-# Every environment of hyperparams/trpo.yml takes, for a fair comparison, each key of its TRPO entry that QProp
+# Every environment that TRPO has an entry for takes, for a fair comparison, each key of its TRPO entry that QProp
 # shares: the budget, VecNormalize, n_envs, n_steps, batch_size, gamma, gae_lambda, target_kl, learning_rate (the
-# value function's), the CG solve and n_critic_updates as n_value_updates. An exception needs a measured reason,
-# written beside it (there is none at present; tests/test_zoo.py checks this). TRPO's use_sde, sde_sample_freq
-# and sub_sampling_factor have no QProp counterpart. Keys that TRPO's entry leaves at TRPO's class defaults keep
-# the paper's values here: the KL step 0.01 wherever TRPO's entry sets none, and on Pendulum-v1 GAE lambda 0.97 and
-# QProp's CG defaults (10 steps, damping 1e-5).
+# value function's), the CG solve and n_critic_updates as n_value_updates. TRPO's use_sde, sde_sample_freq and
+# sub_sampling_factor have no QProp counterpart. Keys that TRPO's entry leaves at TRPO's class defaults keep the
+# paper's values: the KL step 0.01 wherever TRPO's entry sets none, and on Pendulum-v1 GAE lambda 0.97 and QProp's
+# CG defaults (10 steps, damping 1e-5). The rule and its key mapping are implemented once, in
+# sb3_qprop/zoo/fallback.py:
+# - the environments of hyperparams/trpo.yml have entries here, which hold those values; an exception needs a
+#   measured reason, written beside it (there is none at present; tests/test_zoo.py checks the entries against
+#   sb3_qprop/zoo/fallback.py);
+# - every other environment with a TRPO entry, in this package's trpo.yml or else rl-zoo3's own (classic control,
+#   Box2D, BipedalWalker, PyBullet, the v4 MuJoCo ids), has no entry here: python -m sb3_qprop.zoo train --algo qprop
+#   gives it the `default` entry below overlaid with the keys QProp shares of TRPO's entry, at load time, and prints
+#   where each key came from (see docs/zoo.md).
 #
 # At 300k steps, 3 seeds, TRPO's settings beat the paper's batch settings (1000 steps, GAE lambda 0.97, QProp's CG
 # and value-function defaults) on Hopper, HalfCheetah and Walker2d v5 (docs/benchmarks/results.md, the
@@ -22,7 +29,7 @@
 
 # Any other environment with Box observation and action spaces: the paper's batch settings, n_steps 1000
 # (n_envs 1, the smallest of the paper's batches), GAE lambda 0.97, and QProp's defaults for CG (10 steps,
-# damping 1e-5) and the value function.
+# damping 1e-5) and the value function; overlaid with TRPO's settings where TRPO has an entry (see above).
 default: &qprop-paper
   policy: 'MlpPolicy'
   n_timesteps: !!float 1e6

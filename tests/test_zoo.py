@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import optuna
 import pytest
+import torch as th
 import yaml
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 from rl_zoo3.utils import ALGOS
@@ -19,7 +20,17 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_qprop import QProp
-from sb3_qprop.zoo import add_default_conf_file, default_conf_file, hyperparams_dir, register
+from sb3_qprop.zoo import (
+    FALLBACK_CONF,
+    add_default_conf_file,
+    default_conf_file,
+    hyperparams_dir,
+    register,
+    trpo_conf_file,
+    zoo_hyperparams_dir,
+)
+from sb3_qprop.zoo import fallback as fallback_module
+from sb3_qprop.zoo.fallback import QPROP_KEY_OF_TRPO_KEY, TRPO_ONLY_KEYS, QPropHyperparams, fallback, trpo_overlay
 from sb3_qprop.zoo.hyperparams_opt import N_STEPS_CHOICES_ENV, convert_qprop_params, sample_qprop_params
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,23 +47,14 @@ ENVS = [
     "Pendulum-v1",
 ]
 CLASSES = {"qprop": QProp, "ppo": PPO, "trpo": TRPO}
-# Keys of an rl-zoo3 YAML entry that ExperimentManager consumes instead of passing them to the algorithm.
-ZOO_KEYS = {"n_timesteps", "normalize", "n_envs", "env_wrapper", "vec_env_wrapper", "frame_stack", "callback", "env_kwargs"}
+# Keys of an rl-zoo3 YAML entry that ExperimentManager consumes instead of passing them to the algorithm (bar policy).
+ZOO_KEYS = set(fallback_module.ZOO_KEYS) - {"policy"}
 # rl-zoo3's values of its keys that an entry leaves out (the others default to nothing).
 ZOO_DEFAULTS = {"normalize": False, "n_envs": 1}
-# Every key of a trpo.yml entry that QProp shares, as QProp key -> TRPO key: qprop.yml gives every env of trpo.yml
-# TRPO's value of each, except the QPROP_TRPO_EXCEPTIONS. A key that TRPO's entry leaves out binds only for the
-# zoo's own keys (ZOO_DEFAULTS); other left-out keys are at TRPO's untuned class defaults and QProp keeps its own.
-SAME_NAME_KEYS = [
-    *sorted(ZOO_KEYS), "policy", "policy_kwargs", "n_steps", "batch_size", "gamma", "gae_lambda", "target_kl",
-    "learning_rate", "normalize_advantage", "cg_max_steps", "cg_damping", "line_search_shrinking_factor",
-    "line_search_max_iter",
-]  # fmt: skip
-QPROP_FROM_TRPO = {**{key: key for key in SAME_NAME_KEYS}, "n_value_updates": "n_critic_updates"}
-# TRPO's keys without a QProp counterpart: gSDE, and the subsampled batch of the Fisher-vector products.
-TRPO_ONLY_KEYS = {"use_sde", "sde_sample_freq", "sub_sampling_factor"}
 # (env, QProp key) -> the measured reason why qprop.yml departs from TRPO's value there. None at present.
 QPROP_TRPO_EXCEPTIONS: dict[tuple[str, str], str] = {}
+# Environments that neither qprop.yml nor trpo.yml of this package has, and rl-zoo3's trpo.yml has (Box actions).
+FALLBACK_ENVS = ["MountainCarContinuous-v0", "BipedalWalker-v3"]
 
 # Tiny runs: 1024 steps of Pendulum-v1 in batches of 256 (one env), evaluated twice.
 ENV = "Pendulum-v1"
@@ -134,21 +136,132 @@ def test_qprop_hyperparams_are_the_papers_critic_settings():
 
 
 def test_qprop_hyperparams_take_trpos_settings():
-    """Every env of trpo.yml: qprop.yml holds TRPO's value of every key they share, or a measured exception."""
+    """
+    Every env of trpo.yml: qprop.yml's own entry holds the fallback's value (sb3_qprop.zoo.fallback: TRPO's value)
+    of every key that TRPO's entry sets and QProp shares, and rl-zoo3's defaults of the zoo keys that it leaves out;
+    or a measured exception.
+    """
     entries, trpo_entries = load_hyperparams("qprop"), load_hyperparams("trpo")
     defaults = {name: p.default for name, p in inspect.signature(QProp.__init__).parameters.items()} | ZOO_DEFAULTS
-    assert set(QPROP_FROM_TRPO) <= set(defaults) | ZOO_KEYS
-    for env_id, trpo_entry in trpo_entries.items():
-        assert set(trpo_entry) <= set(QPROP_FROM_TRPO.values()) | TRPO_ONLY_KEYS, f"{env_id}: map the new TRPO keys"
-        for key, trpo_key in QPROP_FROM_TRPO.items():
-            if trpo_key not in trpo_entry and trpo_key not in ZOO_DEFAULTS:
-                continue  # TRPO's class default, not tuned
-            trpo_value = trpo_entry.get(trpo_key, ZOO_DEFAULTS.get(trpo_key))
+    for env_id in trpo_entries:
+        resolved = fallback(env_id)
+        assert resolved is not None and resolved.trpo_file == hyperparams_dir() / "trpo.yml"
+        assert set(resolved.left_out) <= set(TRPO_ONLY_KEYS), f"{env_id}: map the new TRPO keys"
+        from_trpo = {key: value for key, value in resolved.hyperparams.items() if resolved.sources[key] != "default"}
+        for key, trpo_value in (ZOO_DEFAULTS | from_trpo).items():
             qprop_value = entries[env_id].get(key, defaults.get(key))
             if (env_id, key) in QPROP_TRPO_EXCEPTIONS:
                 assert qprop_value != trpo_value, f"{env_id}, {key}: the exception is stale"
             else:
                 assert qprop_value == trpo_value, f"{env_id}, {key}: qprop.yml {qprop_value!r}, trpo.yml {trpo_value!r}"
+
+
+def test_shared_keys():
+    """The keys QProp shares with TRPO: every TRPO argument is shared (under QProp's name) or TRPO's own."""
+    qprop_args = set(inspect.signature(QProp.__init__).parameters) - {"self", "env", "_init_setup_model"}
+    trpo_args = set(inspect.signature(TRPO.__init__).parameters) - {"self", "env", "_init_setup_model"}
+    zoo_keys = set(fallback_module.ZOO_KEYS)
+    assert set(QPROP_KEY_OF_TRPO_KEY) | set(TRPO_ONLY_KEYS) == trpo_args | zoo_keys
+    assert set(QPROP_KEY_OF_TRPO_KEY.values()) <= qprop_args | zoo_keys
+    assert not set(TRPO_ONLY_KEYS) & qprop_args
+    assert QPROP_KEY_OF_TRPO_KEY["n_critic_updates"] == "n_value_updates"
+    assert "n_critic_updates" not in qprop_args and "n_value_updates" not in trpo_args
+    # Every key of every TRPO entry, of this package's file and rl-zoo3's, is known.
+    for path in (hyperparams_dir() / "trpo.yml", zoo_hyperparams_dir() / "trpo.yml"):
+        for env_id, entry in yaml.safe_load(path.read_text()).items():
+            assert set(entry) <= set(QPROP_KEY_OF_TRPO_KEY) | set(TRPO_ONLY_KEYS), f"{path}, {env_id}"
+    shared, left_out = trpo_overlay({"n_critic_updates": 15, "use_sde": True, "gamma": 0.9, "normalize": True})
+    assert shared == {"n_value_updates": 15, "gamma": 0.9, "normalize": True} and left_out == {"use_sde": True}
+
+
+@pytest.mark.parametrize("env_id", FALLBACK_ENVS)
+def test_fallback_takes_trpos_settings(env_id):
+    """An env only rl-zoo3's trpo.yml has: qprop.yml's default, overlaid with TRPO's entry (without gSDE)."""
+    own, default = load_hyperparams("qprop"), load_hyperparams("qprop")["default"]
+    assert env_id not in own and env_id not in load_hyperparams("trpo")
+    trpo_file = zoo_hyperparams_dir() / "trpo.yml"
+    assert trpo_conf_file(env_id) == trpo_file and default_conf_file("qprop", env_id) == FALLBACK_CONF
+    trpo_entry = yaml.safe_load(trpo_file.read_text())[env_id]
+    resolved = QPropHyperparams(verbose=False)[env_id]
+    assert (resolved["normalize"], resolved["n_envs"], resolved["n_timesteps"]) == (True, 2, trpo_entry["n_timesteps"])
+    assert not set(TRPO_ONLY_KEYS) & set(resolved)
+    if env_id == "BipedalWalker-v3":  # rl-zoo3's MuJoCo defaults
+        assert trpo_entry["n_steps"] == 1024 and trpo_entry["sub_sampling_factor"] == 1
+        expected = dict(n_steps=1024, batch_size=128, gae_lambda=0.95, cg_max_steps=25, cg_damping=0.1)
+        expected.update(n_value_updates=20, learning_rate=1e-3, gamma=0.99)
+        assert {key: resolved[key] for key in expected} == expected
+    else:  # TRPO's entry sets no n_steps (TRPO's class default, untuned): QProp keeps the paper's
+        assert trpo_entry["use_sde"] and "n_steps" not in trpo_entry
+        assert (resolved["n_steps"], resolved["gae_lambda"]) == (default["n_steps"], default["gae_lambda"])
+    # The critic's settings and the KL step (set by neither entry) are qprop.yml's default.
+    for key in ("qf_learning_rate", "qf_batch_size", "qf_updates_ratio", "buffer_size", "learning_starts", "tau"):
+        assert resolved[key] == default[key]
+    assert resolved["target_kl"] == 0.01 and resolved["policy_update"] == "trpo"
+
+
+def test_fallback_prints_sources(capsys):
+    hyperparams = QPropHyperparams()
+    assert "MountainCarContinuous-v0" in hyperparams and capsys.readouterr().out == ""  # no lookup, no print
+    entry = hyperparams["MountainCarContinuous-v0"]
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("QProp has no entry for MountainCarContinuous-v0") and str(zoo_hyperparams_dir()) in lines[0]
+    by_key = {line.split(":")[0].strip(): line for line in lines[1:-1]}
+    assert set(by_key) == set(entry)
+    assert by_key["n_envs"].endswith("<- rl-zoo3's trpo.yml, MountainCarContinuous-v0")
+    assert by_key["n_steps"].endswith("<- qprop.yml, default")
+    assert lines[-1] == "Left out, TRPO's keys that QProp lacks: sde_sample_freq: 4, use_sde: True"
+    hyperparams["BipedalWalker-v3"]
+    output = capsys.readouterr().out
+    assert "n_value_updates: 20" in output and "BipedalWalker-v3 (n_critic_updates)" in output
+    hyperparams["Hopper-v5"]  # an entry of its own: nothing to say
+    assert capsys.readouterr().out == ""
+
+
+def test_fallback_leaves_own_entries_alone():
+    """Envs with an entry in qprop.yml get it unchanged (from qprop.yml); envs without a TRPO entry get the default."""
+    own = load_hyperparams("qprop")
+    hyperparams = QPropHyperparams(verbose=False)
+    for env_id, entry in own.items():
+        assert hyperparams[env_id] == entry
+        if env_id != "default":
+            assert default_conf_file("qprop", env_id) == hyperparams_dir() / "qprop.yml"
+    # This package's trpo.yml comes before rl-zoo3's (Pendulum-v1 is in both)
+    assert trpo_conf_file("Pendulum-v1") == hyperparams_dir() / "trpo.yml"
+    assert fallback("Hopper-v4").trpo_file == zoo_hyperparams_dir() / "trpo.yml"  # type: ignore[union-attr]
+    # No TRPO entry anywhere (rl-zoo3's trpo.yml only has its untuned default): qprop.yml and its default entry
+    assert fallback("HumanoidStandup-v5") is None and fallback("default") is None
+    assert "HumanoidStandup-v5" not in hyperparams
+    assert default_conf_file("qprop", "HumanoidStandup-v5") == hyperparams_dir() / "qprop.yml"
+    with pytest.raises(KeyError):
+        hyperparams["HumanoidStandup-v5"]
+
+
+def test_fallback_entries_construct_qprop():
+    """Every entry the fallback gives (every env of both TRPO files without one in qprop.yml) is valid for QProp."""
+    own, hyperparams = load_hyperparams("qprop"), QPropHyperparams(verbose=False)
+    fallback_ids = [env_id for env_id in hyperparams if env_id not in own]
+    assert set(FALLBACK_ENVS) <= set(fallback_ids) and "Hopper-v4" in fallback_ids
+    arguments = [{key: value for key, value in hyperparams[env_id].items() if key not in ZOO_KEYS} for env_id in fallback_ids]
+    env = make_vec_env("Pendulum-v1")
+    for kwargs in {repr(sorted(kwargs.items())): kwargs for kwargs in arguments}.values():  # each distinct one once
+        if isinstance(kwargs.get("policy_kwargs"), str):  # rl-zoo3 evaluates it
+            kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"nn": th.nn})
+        QProp(env=env, **kwargs)
+    env.close()
+
+
+def test_train_fallback(tmp_path):
+    """``train --algo qprop`` on an env only rl-zoo3's trpo.yml has: TRPO's settings, -params on top."""
+    env_id = "MountainCarContinuous-v0"
+    args = ["--env", env_id, "-n", "256", "--eval-freq", "-1", "--num-threads", "1", "--seed", "0", "-f", tmp_path]
+    output = zoo("train", "--algo", "qprop", *args, "--hyperparams", "n_steps:128", "learning_starts:128", cwd=tmp_path)
+    assert f"Loading hyperparameters from: {FALLBACK_CONF}" in output
+    assert "Left out, TRPO's keys that QProp lacks: sde_sample_freq: 4, use_sde: True" in output
+    run = tmp_path / "qprop" / f"{env_id}_1" / env_id
+    config, run_args = read_yaml(run / "config.yml"), read_yaml(run / "args.yml")
+    assert run_args["conf_file"] == FALLBACK_CONF
+    assert (config["normalize"], config["n_envs"], config["n_timesteps"], config["n_steps"]) == (True, 2, 50000, 128)
+    assert "use_sde" not in config and (run / "vecnormalize.pkl").is_file()
 
 
 def test_qprop_constructs_from_every_entry():
@@ -183,7 +296,9 @@ def test_hyperparams_folder_is_the_source_folder():
 def test_default_conf_file():
     folder = hyperparams_dir()
     assert default_conf_file("qprop", "Hopper-v5") == folder / "qprop.yml"
-    assert default_conf_file("qprop", "CartPole-v1") == folder / "qprop.yml"  # its "default" entry: rl-zoo3 has none
+    # No entry in qprop.yml nor a TRPO one: qprop.yml's "default" entry (rl-zoo3 has no qprop.yml)
+    assert default_conf_file("qprop", "HumanoidStandup-v5") == folder / "qprop.yml"
+    assert default_conf_file("qprop", "MountainCarContinuous-v0") == FALLBACK_CONF  # rl-zoo3's trpo.yml has one
     assert default_conf_file("ppo", "Hopper-v5") == folder / "ppo.yml"
     assert default_conf_file("trpo", "Pendulum-v1") == folder / "trpo.yml"
     assert default_conf_file("ppo", "CartPole-v1") is None  # rl-zoo3's own ppo.yml
@@ -357,9 +472,10 @@ def test_installed_package_holds_hyperparams(tmp_path):
     for yml in (ROOT / "hyperparams").glob("*.yml"):
         assert (target / "sb3_qprop" / "hyperparams" / yml.name).is_file()
     check = "import sb3_qprop, sb3_qprop.zoo as z; print(sb3_qprop.__file__); print(z.default_conf_file('qprop', 'Hopper-v5'))"
+    check += "; import sb3_qprop.zoo.fallback as f; print(f.fallback('BipedalWalker-v3').qprop_file)"
     env = {**SUBPROCESS_ENV, "PYTHONPATH": str(target)}
     result = subprocess.run([sys.executable, "-c", check], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-4000:]
-    module_file, conf_file = result.stdout.split()
+    module_file, conf_file, fallback_default = result.stdout.split()
     assert Path(module_file).is_relative_to(target)
-    assert Path(conf_file) == target / "sb3_qprop" / "hyperparams" / "qprop.yml"
+    assert Path(conf_file) == Path(fallback_default) == target / "sb3_qprop" / "hyperparams" / "qprop.yml"

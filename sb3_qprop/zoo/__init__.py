@@ -4,7 +4,8 @@ rl-zoo3 integration: QProp as the rl-zoo3 algorithm ``qprop``, with its hyperpar
 ``python -m sb3_qprop.zoo SCRIPT [ARGS]`` runs rl-zoo3's own script (``train``, ``enjoy``, ``all_plots``,
 ``plot_from_file`` or ``plot_train``) with all its flags, after :func:`register`. Without ``-conf``/``--conf-file``,
 ``train`` reads this package's YAML for the algorithm when it ships one for the environment (``qprop.yml``,
-and ``ppo.yml`` / ``trpo.yml`` with the MuJoCo v5 ids), see :func:`default_conf_file`.
+and ``ppo.yml`` / ``trpo.yml`` with the MuJoCo v5 ids), see :func:`default_conf_file`. QProp on an environment
+that ``qprop.yml`` lacks but TRPO has an entry for starts from TRPO's settings (:mod:`sb3_qprop.zoo.fallback`).
 
 To use QProp from another script built on rl-zoo3, call :func:`register` before it.
 """
@@ -14,6 +15,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import rl_zoo3
 import yaml
@@ -54,22 +56,66 @@ def hyperparams_dir() -> Path:
     return folder
 
 
-def default_conf_file(algo: str, env_id: str) -> Path | None:
+def zoo_hyperparams_dir() -> Path:
+    """:return: the folder of rl-zoo3's own hyperparameter YAMLs"""
+    return Path(rl_zoo3.__file__).parent / "hyperparams"
+
+
+def load_entries(path: Path) -> dict[str, dict[str, Any]]:
+    """
+    :param path: a hyperparameter YAML
+    :return: its entries (YAML merge keys resolved), or none if the file does not exist
+    """
+    if not path.is_file():
+        return {}
+    with path.open() as file:
+        return yaml.safe_load(file) or {}
+
+
+def trpo_conf_file(env_id: str) -> Path:
+    """
+    :param env_id: environment id
+    :return: the TRPO file that ``train --algo trpo --env env_id`` reads: this package's ``trpo.yml`` if it has an
+        entry for ``env_id``, rl-zoo3's own ``trpo.yml`` otherwise
+    """
+    return default_conf_file("trpo", env_id) or zoo_hyperparams_dir() / "trpo.yml"
+
+
+def trpo_entry(env_id: str) -> tuple[Path, dict[str, Any]] | None:
+    """
+    :param env_id: environment id
+    :return: TRPO's entry for ``env_id`` with its file (see :func:`trpo_conf_file`), or None where that file has none
+        (rl-zoo3's ``default`` entry, untuned, is no entry for an environment)
+    """
+    path = trpo_conf_file(env_id)
+    entries = load_entries(path)
+    return (path, entries[env_id]) if env_id in entries and env_id != "default" else None
+
+
+#: The rl-zoo3 hyperparameter "file" (a Python module) of QProp on environments that ``qprop.yml`` lacks.
+FALLBACK_CONF = "sb3_qprop.zoo.fallback"
+
+
+def default_conf_file(algo: str, env_id: str) -> Path | str | None:
     """
     The hyperparameter file ``train`` uses without ``--conf-file``: this package's ``<algo>.yml`` if it has an entry
-    for ``env_id``, or if rl-zoo3 ships no file for ``algo`` (QProp: its ``default`` entry then applies).
+    for ``env_id``, or if rl-zoo3 ships no file for ``algo``. For ``qprop`` on an environment without an entry in
+    ``qprop.yml`` but with a TRPO entry (this package's ``trpo.yml`` or rl-zoo3's): :data:`FALLBACK_CONF`, the module
+    that overlays ``qprop.yml``'s ``default`` entry with TRPO's settings (see :mod:`sb3_qprop.zoo.fallback`).
 
     :param algo: rl-zoo3 algorithm name
     :param env_id: environment id
-    :return: the path, or None to keep rl-zoo3's own ``hyperparams/<algo>.yml``
+    :return: the path (or, for the fallback, the module name), or None to keep rl-zoo3's own ``hyperparams/<algo>.yml``
     """
     path = hyperparams_dir() / f"{algo}.yml"
     if not path.is_file():
         return None
-    with path.open() as file:
-        entries = yaml.safe_load(file)
-    zoo_has_file = (Path(rl_zoo3.__file__).parent / "hyperparams" / f"{algo}.yml").is_file()
-    return path if env_id in entries or not zoo_has_file else None
+    if env_id in load_entries(path):
+        return path
+    if algo == "qprop" and trpo_entry(env_id) is not None:
+        return FALLBACK_CONF
+    zoo_has_file = (zoo_hyperparams_dir() / f"{algo}.yml").is_file()
+    return None if zoo_has_file else path
 
 
 def add_default_conf_file(argv: Sequence[str]) -> list[str]:
