@@ -1,7 +1,9 @@
 """
 Analysis of the benchmark runs of ``benchmarks/run.py``: learning curves, a Table-1-style markdown table and a csv.
 
-Reads every ``RESULTS/runs/*/result.json`` (finished runs only: run.py writes it last) and writes into ``--out``:
+Reads every ``RESULTS/runs/*/result.json`` (finished runs only: run.py writes it last) or, for a ``--record`` folder,
+every ``RECORD/*.json``, of each ``--results`` folder (several: merged, each run once; a run with different results
+in two folders is refused), and writes into ``--out``:
 
 - ``curves_<env>.png``: eval return vs env steps, mean across seeds with a shaded band (``--band``: ±1 std or
   min-max across seeds), one line per algorithm (runs without variant);
@@ -193,13 +195,38 @@ def method_of(result: dict[str, Any]) -> str:
     return result["algo"] + (f"-{result['variant']}" if result.get("variant") else "")
 
 
-def load_results(results_dir: Path) -> list[dict[str, Any]]:
-    """:return: the contents of every ``runs/*/result.json`` under ``results_dir``, sorted by run name"""
-    results = []
-    for path in sorted((results_dir / "runs").glob("*/result.json")):
-        with path.open() as file:
-            results.append(json.load(file))
-    return results
+def result_files(folder: Path) -> list[Path]:
+    """
+    :param folder: a results folder of run.py (``RESULTS/runs/<name>/result.json``) or a record folder of its
+        ``--record`` (``RECORD/<name>.json``)
+    :return: the result files in it, sorted
+    """
+    return sorted((folder / "runs").glob("*/result.json")) or sorted(folder.glob("*.json"))
+
+
+def load_results(folders: Path | Sequence[Path]) -> list[dict[str, Any]]:
+    """
+    Read and merge the finished runs of one or more results or record folders (see :func:`result_files`), e.g. those
+    of several machines that each ran a ``--shard`` of a grid.
+
+    :return: the runs, sorted by run name, each once: a run found in several folders counts once if its results are
+        the same everywhere (a record is a copy of its result.json)
+    :raises ValueError: if a run has different results in two places (two machines ran it, or it was rerun), or a
+        file is not a result of run.py
+    """
+    found: dict[str, tuple[Path, dict[str, Any]]] = {}
+    for folder in [folders] if isinstance(folders, Path) else folders:
+        for path in result_files(folder):
+            with path.open() as file:
+                result = json.load(file)
+            if not isinstance(result, dict) or "name" not in result or "eval" not in result:
+                raise ValueError(f"{path} is not a result.json of run.py")
+            if result["name"] in found and found[result["name"]][1] != result:
+                raise ValueError(
+                    f"run {result['name']} has different results in {found[result['name']][0]} and {path}: keep one"
+                )
+            found.setdefault(result["name"], (path, result))
+    return [found[name][1] for name in sorted(found)]
 
 
 def method_sort_key(method: str) -> tuple[int, str]:
@@ -708,7 +735,30 @@ def plot_env(
     """
     fig = Figure(figsize=(7, 4.5))  # no pyplot: no GUI backend or global figure state
     ax = fig.subplots()
-    colors = mpl.rcParams["axes.prop_cycle"].by_key()["color"]
+    draw_curves(ax, groups, band, threshold, references)
+    band_text = "±1 std" if band == "std" else "min-max"
+    ax.set_title(f"{title}\nmean eval return across seeds, band: {band_text} across seeds")
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def draw_curves(
+    ax: Any,
+    groups: dict[str, list[dict[str, Any]]],
+    band: str,
+    threshold: float | None,
+    references: dict[str, list[dict[str, Any]]] | None = None,
+    colors: dict[str, str] | None = None,
+) -> None:
+    """
+    Draw the eval return vs env steps of each method in ``groups`` on the matplotlib axes ``ax``: the mean across
+    seeds with a shaded band (``band``: ±1 sample std or min-max across seeds), each with a legend label;
+    ``references`` as thin dashed lines without band; ``threshold`` as a dotted line; axis labels and grid.
+
+    :param colors: a color per method (default: matplotlib's color cycle, in method order)
+    """
+    cycle = mpl.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, (method, runs) in enumerate(sorted(groups.items(), key=lambda item: method_sort_key(item[0]))):
         steps, curves = aligned_curves(runs)
         mean = curves.mean(axis=0)
@@ -717,7 +767,7 @@ def plot_env(
         else:
             spread = curves.std(axis=0, ddof=1) if len(curves) > 1 else np.zeros_like(mean)
             low, high = mean - spread, mean + spread
-        color = colors[i % len(colors)]
+        color = (colors or {}).get(method, cycle[i % len(cycle)])
         ax.plot(steps, mean, color=color, label=f"{method} (n={len(runs)})")
         ax.fill_between(steps, low, high, color=color, alpha=0.2, linewidth=0)
     styles = ["--", "-.", (0, (5, 1, 1, 1, 1, 1))]
@@ -734,14 +784,9 @@ def plot_env(
         )
     if threshold is not None:
         ax.axhline(threshold, color="black", linestyle=":", linewidth=1, label=f"threshold {threshold:g}")
-    band_text = "±1 std" if band == "std" else "min-max"
-    ax.set_title(f"{title}\nmean eval return across seeds, band: {band_text} across seeds")
     ax.set_xlabel("env steps")
     ax.set_ylabel("eval return (deterministic)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
 
 
 def unique(values: list[Any]) -> list[Any]:
@@ -818,7 +863,7 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
 
 
 def analyze(
-    results_dir: Path,
+    results_dirs: Path | Sequence[Path],
     out: Path,
     band: str = "std",
     overrides: dict[str, float] | None = None,
@@ -827,16 +872,16 @@ def analyze(
 ) -> list[Path]:
     """
     Write figures, ``table.md``, ``results.md``, ``summary.csv``, ``aggregate.json`` and ``aggregate.csv`` for the
-    runs under ``results_dir``.
+    runs under ``results_dirs`` (results or record folders, merged by :func:`load_results`).
 
     :param overrides: reward thresholds (see :func:`threshold_for`)
     :param references: normalisation of the aggregate (see :func:`reference_scores`)
     :param reps: bootstrap resamples of the aggregate's intervals
     :return: the written files
     """
-    results = load_results(results_dir)
+    results = load_results(results_dirs)
     if not results:
-        raise SystemExit(f"no result.json under {results_dir / 'runs'}")
+        raise SystemExit(f"no result.json in {results_dirs}")
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(results, overrides)
     written = []
@@ -905,7 +950,13 @@ def parse_reference(text: str) -> tuple[str, tuple[float, float]]:
 def main(argv: list[str] | None = None) -> int:
     """Command line entry point."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--results", type=Path, default=ROOT / "benchmarks" / "results", help="run.py's results folder")
+    parser.add_argument(
+        "--results",
+        nargs="+",
+        type=Path,
+        default=[ROOT / "benchmarks" / "results"],
+        help="run.py's results folders or --record folders, merged (a run in several must have the same results)",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks", help="output folder")
     parser.add_argument("--band", choices=["std", "minmax"], default="std", help="shaded band: ±1 std or min-max across seeds")
     parser.add_argument(
@@ -944,7 +995,11 @@ def main(argv: list[str] | None = None) -> int:
             path.write_text(relativise_report(path.read_text()))
             print(path)
         return 0
-    for path in analyze(args.results, args.out, args.band, dict(args.threshold), dict(args.reference), args.bootstrap_reps):
+    try:
+        written = analyze(args.results, args.out, args.band, dict(args.threshold), dict(args.reference), args.bootstrap_reps)
+    except ValueError as error:  # a run with different results in two folders
+        raise SystemExit(str(error)) from error
+    for path in written:
         print(path)
     return 0
 

@@ -35,7 +35,7 @@ def make_result(method: str, env: str, seed: int, last_eval: int = BUDGET) -> di
     evaluated every EVAL_FREQ steps up to ``last_eval`` (and once past the budget, which must not count)"""
     algo, _, variant = method.partition("-")
     timesteps = [*range(EVAL_FREQ, last_eval + 1, EVAL_FREQ), BUDGET + EVAL_FREQ]
-    mean_returns = [OFFSET[env] + slope(method, seed) * step for step in timesteps]
+    mean_returns = [OFFSET.get(env, 0.0) + slope(method, seed) * step for step in timesteps]
     mean_returns[-1] = 1e9  # past the budget
     name = f"{method}_{env}_s{seed}"
     return {

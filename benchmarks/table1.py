@@ -1,0 +1,797 @@
+"""
+The Table 1 benchmark (Gu et al., 2017, Table 1, on the Gymnasium v5 MuJoCo tasks): QProp, TRPO, PPO and the
+``qprop-paper-code`` line, 3 seeds, 1M env steps, an evaluation every 20,000 steps; its report, from the runs that
+``benchmarks/run.py --record docs/benchmarks/table1/runs`` recorded.
+
+One command, from the repository root::
+
+    python benchmarks/table1.py
+
+reads the record folders (``--records``, several merged: each run once, a run with different results in two of them
+refused; default ``docs/benchmarks/table1/runs``) and writes:
+
+- ``docs/benchmarks/table1.md`` (``--report``): the grid and its progress (done, running, pending, in launch order,
+  with the measured throughput and the core-hours left), the exact environment, Table 1's layout per domain (max
+  average return and steps to the paper's threshold) beside the paper's own figures, the mean of the evaluation curve
+  and the final return (mean ± std and each seed), the cost per run (wall-clock and CPU seconds), the aggregate over
+  the domains (rliable's statistics), and what users pick instead (rl-zoo3's published TD3 and SAC, and this
+  project's TD3 runs at 300k);
+- into ``--out`` (default ``docs/benchmarks/table1/``): ``summary.csv`` (one row per run: ``env, algo, seed,
+  timesteps, max_return, final_return, curve_mean, steps_to_threshold, wall_s``), ``aggregate.json``,
+  ``curves.png`` (the seven domains) and ``performance_profiles.png``.
+
+The numbers are those of ``analyze.py`` (:func:`analyze.seed_stats`: max return, final return = the mean of the last
+3 evaluations, mean of the evaluation curve, steps to threshold; :func:`analyze.aggregate`: IQM and probability of
+improvement with stratified bootstrap intervals). The aggregate's normalised score is ``(score - random) / (threshold
+- random)``: 0 for a uniformly random policy (its mean return over 10 episodes on the v5 task, measured once by
+``python benchmarks/table1.py --measure-random`` into ``docs/benchmarks/table1/random_scores.json``) and 1 for the
+paper's threshold of the domain. Both ends are fixed, so a run's score does not move as the grid fills in (as it
+would with the best run on the domain as the top), and they exist for all seven domains (D4RL's reference scores
+cover three).
+"""
+
+import argparse
+import csv
+import json
+import os
+import re
+import sys
+from argparse import Namespace
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import analyze
+import gymnasium as gym
+import numpy as np
+import run
+from analyze import mean_std, method_of, method_sort_key, rerunnable, seed_stats, threshold_for
+from matplotlib.figure import Figure
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs" / "benchmarks"
+
+#: The domains in the paper's order (its Table 1's rows), as Gymnasium v5 ids.
+DOMAINS = ["Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "Reacher-v5", "Swimmer-v5", "Walker2d-v5"]
+#: The grid's order of the domains (launch order: the cheap ones first).
+LAUNCH_ENVS = ["Reacher-v5", "Swimmer-v5", "Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5"]
+SEEDS = [0, 1, 2]
+STEPS = 1_000_000
+EVAL_FREQ = 20_000
+#: The lines of the report, in its order.
+METHODS = ["qprop", "trpo", "ppo", "qprop-paper-code"]
+#: The grid, in launch order: (algorithms, envs) of each run.py command; each command runs seed-major.
+PLAN = [(["trpo", "ppo"], LAUNCH_ENVS), (["qprop"], LAUNCH_ENVS), (["qprop-paper-code"], ["HalfCheetah-v5", "Humanoid-v5"])]
+#: The run.py options shared by the grid's commands.
+GRID_OPTIONS = (
+    f"--seeds {' '.join(map(str, SEEDS))} --steps {STEPS} --eval-freq {EVAL_FREQ} --results benchmarks/results/table1 "
+    "--record docs/benchmarks/table1/runs"
+)
+
+#: Gu et al. (2017), Table 1, as printed (bold, the best of a row, left out): per domain the threshold and, per
+#: column, (max average return in the first 30k episodes, episodes to cross the threshold). Gym v1 tasks.
+PAPER_TABLE1 = {
+    "Ant": ("3500", {"TR-c-Q-Prop": ("3534", "4975"), "TRPO": ("4239", "13825"), "DDPG": ("957", "N/A")}),
+    "HalfCheetah": ("4700", {"TR-c-Q-Prop": ("4811", "20785"), "TRPO": ("4734", "26370"), "DDPG": ("7490", "600")}),
+    "Hopper": ("2000", {"TR-c-Q-Prop": ("2957", "5945"), "TRPO": ("2486", "5715"), "DDPG": ("2604", "965")}),
+    "Humanoid": ("2500", {"TR-c-Q-Prop": (">3492", "14750"), "TRPO": ("918", ">30000"), "DDPG": ("552", "N/A")}),
+    "Reacher": ("-7", {"TR-c-Q-Prop": ("-6.0", "2060"), "TRPO": ("-6.7", "2840"), "DDPG": ("-6.6", "1800")}),
+    "Swimmer": ("90", {"TR-c-Q-Prop": ("103", "2045"), "TRPO": ("110", "3025"), "DDPG": ("150", "500")}),
+    "Walker2d": ("3000", {"TR-c-Q-Prop": ("4030", "3685"), "TRPO": ("3567", "18875"), "DDPG": ("3626", "2125")}),
+}
+
+#: rl-zoo3's published figures: ``benchmark.md`` of DLR-RM/rl-baselines3-zoo (not in the rl_zoo3 wheel).
+ZOO_SOURCE = (
+    "[`benchmark.md`](https://github.com/DLR-RM/rl-baselines3-zoo/blob/22e3ff2450fd92033f7f032915e1f64894a09584/"
+    "benchmark.md) of DLR-RM/rl-baselines3-zoo at commit 22e3ff2 (2026-04-23, `rl_zoo3/version.txt` 2.9.0a2; the "
+    "file last changed in 61a0d13, 2023-04-11; the rl_zoo3 2.9.2 wheel installed for the runs does not ship it)"
+)
+#: Its rows of TD3 and SAC on the MuJoCo tasks: (algo, env id) -> (mean_reward, std_reward, n_timesteps,
+#: eval_timesteps, eval_episodes), as printed. No Reacher row (only ReacherBulletEnv).
+ZOO_BENCHMARK = {
+    ("td3", "Ant-v3"): (5813.274, 589.773, "1M", 149393, 151),
+    ("td3", "HalfCheetah-v3"): (9655.666, 969.916, "1M", 150000, 150),
+    ("td3", "Hopper-v3"): (3606.390, 4.027, "1M", 150000, 150),
+    ("td3", "Humanoid-v3"): (5566.687, 14.544, "2M", 150000, 150),
+    ("td3", "Swimmer-v3"): (359.127, 1.244, "1M", 150000, 150),
+    ("td3", "Walker2d-v3"): (4717.823, 46.303, "1M", 150000, 150),
+    ("sac", "Ant-v3"): (4615.791, 1354.111, "1M", 149074, 165),
+    ("sac", "HalfCheetah-v3"): (9535.451, 100.470, "1M", 150000, 150),
+    ("sac", "Hopper-v3"): (2325.547, 1129.676, "1M", 149841, 236),
+    ("sac", "Humanoid-v3"): (6232.287, 279.885, "2M", 149460, 150),
+    ("sac", "Swimmer-v3"): (345.568, 3.084, "1M", 150000, 150),
+    ("sac", "Walker2d-v3"): (3863.203, 254.347, "1M", 149309, 150),
+}
+
+#: This project's TD3 reference runs (seed 0, 300k steps, v5): analyze.py's summary and table of them.
+TD3_REFERENCE = DOCS / "td3_reference"
+
+#: The constraints file of the Table 1 runs (its header holds the install command).
+CONSTRAINTS = ROOT / "benchmarks" / "constraints-table1.txt"
+
+#: Episodes of the random policy per domain (``--measure-random``).
+RANDOM_EPISODES = 10
+
+#: The columns of summary.csv.
+SUMMARY_FIELDS = [
+    "env",
+    "algo",
+    "seed",
+    "timesteps",
+    "max_return",
+    "final_return",
+    "curve_mean",
+    "steps_to_threshold",
+    "wall_s",
+]
+
+COLORS = {"qprop": "C0", "trpo": "C1", "ppo": "C2", "qprop-paper-code": "C3"}
+
+
+def grid_names() -> list[str]:
+    """:return: the names of the grid's 69 runs, in launch order (run.py's :func:`build_grid` for each command of PLAN)"""
+    names = []
+    for algos, envs in PLAN:
+        args = Namespace(
+            algos=algos, envs=envs, seeds=SEEDS, hyperparams=[], ablation=False, variants=[], variant_algos=[], shard=None
+        )
+        names += [spec.name for spec in run.build_grid(args)]
+    return names
+
+
+def name_domain(name: str) -> tuple[str, str]:
+    """:return: the (method, env) of a run name ``<method>_<env>_s<seed>``"""
+    method, env, _ = name.split("_")
+    return method, env
+
+
+def run_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """
+    :return: one row per run in the columns of :data:`SUMMARY_FIELDS` (``timesteps``: the env steps it trained, from
+        its model; the statistics count the evaluations within its budget; ``curve_mean`` and ``steps_to_threshold``
+        None where its evaluations stop early or it never crossed), with its CPU seconds and episodes to threshold
+    """
+    rows = []
+    for result in results:
+        stats = seed_stats(result, threshold_for(result["env"]))
+        rows.append(
+            {
+                "env": result["env"],
+                "algo": method_of(result),
+                "seed": result["seed"],
+                "timesteps": result.get("trained_timesteps") or result["steps"],
+                "max_return": stats["max_return"],
+                "final_return": stats["final_return"],
+                "curve_mean": stats["curve_mean"] if stats["reaches_budget"] else None,
+                "steps_to_threshold": stats["steps_to_threshold"],
+                "wall_s": result["wall_time_s"],
+                "cpu_s": result.get("cpu_time_s"),
+                "episodes_to_threshold": stats["episodes_to_threshold"],
+            }
+        )
+    return sorted(
+        rows,
+        key=lambda row: (
+            DOMAINS.index(row["env"]) if row["env"] in DOMAINS else 99,
+            method_sort_key(row["algo"]),
+            row["seed"],
+        ),
+    )
+
+
+def write_summary(rows: list[dict[str, Any]], path: Path) -> None:
+    """Write the run rows to ``path`` in the columns of :data:`SUMMARY_FIELDS` (None as an empty cell)."""
+    with path.open("w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=SUMMARY_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({key: "" if row[key] is None else row[key] for key in SUMMARY_FIELDS})
+
+
+def groups_of(rows: list[dict[str, Any]]) -> dict[tuple[str, str], list[dict[str, Any]]]:
+    """:return: the run rows by (env, method)"""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        groups[(row["env"], row["algo"])].append(row)
+    return groups
+
+
+def ordered_methods(methods: set[str]) -> list[str]:
+    """:return: ``methods`` in the report's order (:data:`METHODS` first)"""
+    return sorted(methods, key=lambda m: (METHODS.index(m) if m in METHODS else len(METHODS), method_sort_key(m)))
+
+
+def threshold_cell(runs: list[dict[str, Any]]) -> str:
+    """:return: steps (and training episodes) to threshold over the seeds that crossed, ``n/N``, or "not reached\""""
+    crossed = [row for row in runs if row["steps_to_threshold"] is not None]
+    if not crossed:
+        return f"not reached (0/{len(runs)})"
+    steps = mean_std([row["steps_to_threshold"] for row in crossed], 0)
+    episodes = mean_std([row["episodes_to_threshold"] for row in crossed], 0)
+    return f"{steps} steps ({episodes} episodes), {len(crossed)}/{len(runs)}"
+
+
+def mujoco_of(results: list[dict[str, Any]]) -> str:
+    """:return: the mujoco version(s) of the runs, from their recorded versions"""
+    found = sorted({r.get("versions", {}).get("mujoco", "?") for r in results})
+    return "mujoco " + " and ".join(found) if found else "no runs"
+
+
+def table1_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -> str:
+    """:return: Table 1's layout per domain, our lines (mean ± std over seeds) and the paper's beside them"""
+    groups = groups_of(rows)
+    lines = [
+        "| Domain | Threshold | Line | Seeds | Max average return | To threshold |",
+        "|---|---:|---|---:|---:|---|",
+    ]
+    for env in DOMAINS:
+        name = env.split("-v")[0]
+        threshold, paper = PAPER_TABLE1[name]
+        for method in METHODS:
+            runs = groups.get((env, method), [])
+            if runs:
+                max_return = mean_std([row["max_return"] for row in runs])
+                cell = threshold_cell(runs)
+                lines.append(f"| {env} | {threshold} | ours: {method} | {len(runs)} | {max_return} | {cell} |")
+            elif method != "qprop-paper-code" or env in PLAN[2][1]:
+                lines.append(f"| {env} | {threshold} | ours: {method} | 0 | pending | pending |")
+        for column, (max_return, episodes) in paper.items():
+            episodes_text = episodes if episodes == "N/A" else f"{episodes} episodes"
+            lines.append(f"| {env} | {threshold} | paper: {column} ({name}-v1) | - | {max_return} | {episodes_text} |")
+    lines += [
+        "",
+        f"Ours: Gymnasium v5 tasks, {mujoco_of(results)} (the runs' recorded versions), {STEPS:,} env steps per run, "
+        "deterministic evaluations; max average return: each seed's best evaluation (mean of its episodes), then mean "
+        "± sample std over the seeds; to threshold: the first evaluation at or above the threshold, mean ± std over "
+        'the seeds that crossed, with the training episodes completed by then, and how many seeds crossed; "not '
+        'reached" where none did. Paper: Gu et al. (2017), Table 1, copied as printed (its bold left out): Gym v1 '
+        "tasks (mujoco-py; the paper states no MuJoCo version), the max average return in the first 30k episodes and "
+        "the episodes to cross the threshold, of the best of a hyperparameter sweep (batch sizes of 1000, 5000 or "
+        "25000 steps, Appendix D); columns TR-c-Q-Prop (conservative Q-Prop with trust-region updates), TRPO and "
+        'DDPG. ">" and N/A are the paper\'s (N/A: never crossed). Its budget is counted in episodes (30k, up to 30M '
+        "steps for the 1000-step tasks), ours in steps (1M), so the figures are not at the same budget.",
+    ]
+    return "\n".join(lines)
+
+
+def per_seed_markdown(rows: list[dict[str, Any]]) -> str:
+    """:return: the per-run table: max, final, curve mean, steps and episodes to threshold, wall and CPU seconds"""
+    lines = [
+        "| Domain | Method | Seed | Max average return | Final return (last 3) | Mean of eval curve | Steps to threshold "
+        "| Episodes to threshold | Wall s | CPU s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in rows:
+        curve = "stops early" if row["curve_mean"] is None else f"{row['curve_mean']:.1f}"
+        steps = "not reached" if row["steps_to_threshold"] is None else f"{row['steps_to_threshold']:,}"
+        episodes = "-" if row["episodes_to_threshold"] is None else f"{row['episodes_to_threshold']:,}"
+        cpu = "-" if row["cpu_s"] is None else f"{row['cpu_s']:.0f}"
+        lines.append(
+            f"| {row['env']} | {row['algo']} | {row['seed']} | {row['max_return']:.1f} | {row['final_return']:.1f} "
+            f"| {curve} | {steps} | {episodes} | {row['wall_s']:.0f} | {cpu} |"
+        )
+    return "\n".join(lines)
+
+
+def cost_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -> str:
+    """:return: the cost per run, per domain and method: wall-clock and CPU seconds, env steps per second, CPU s per 1M"""
+    lines = [
+        "| Domain | Method | Runs | Wall s per run | CPU s per run | Env steps per wall s | CPU s per 1M steps |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for (env, method), runs in groups_of(rows).items():
+        cpu = [row["cpu_s"] for row in runs if row["cpu_s"] is not None]
+        rate = [row["timesteps"] / row["wall_s"] for row in runs]
+        per_million = [row["cpu_s"] / row["timesteps"] * 1e6 for row in runs if row["cpu_s"] is not None]
+        lines.append(
+            f"| {env} | {method} | {len(runs)} | {mean_std([row['wall_s'] for row in runs], 0)} | {mean_std(cpu, 0)} "
+            f"| {mean_std(rate, 0)} | {mean_std(per_million, 0)} |"
+        )
+    machines = analyze.unique([r["machine"] for r in results])
+    described = "; ".join(f"{m.get('cpu_model')}, {m.get('cpu_count')} cores" for m in machines)
+    lines += [
+        "",
+        f"Mean ± std over the seeds; {mujoco_of(results)}; machine: {described}. Each run is one single-threaded process "
+        "(CPU seconds: user + system of the run's process tree, from `os.wait4`). Wall-clock is what a user waits; it "
+        "is noisy here, because the runs share a 2-core machine with other work (two runs of this grid at a time, "
+        "beside other benchmark grids), so CPU seconds is the steadier figure of what a run costs.",
+    ]
+    return "\n".join(lines)
+
+
+def random_references(path: Path) -> dict[str, tuple[float, float]]:
+    """:return: the aggregate's normalisation per env: (random policy's mean return, the paper's threshold)"""
+    if not path.is_file():
+        return {}
+    scores = json.loads(path.read_text())["scores"]
+    return {env: (info["mean"], threshold_for(env)) for env, info in scores.items() if threshold_for(env) is not None}
+
+
+def measure_random(path: Path, envs: list[str] = DOMAINS, episodes: int = RANDOM_EPISODES) -> None:
+    """Write the mean return of a uniformly random policy over ``episodes`` episodes (seeds 0, 1, ...) of each env."""
+    scores = {}
+    for env_id in envs:
+        env = gym.make(env_id)
+        env.action_space.seed(0)
+        returns = []
+        for episode in range(episodes):
+            env.reset(seed=episode)
+            total, done = 0.0, False
+            while not done:
+                _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+                total += float(reward)
+                done = terminated or truncated
+            returns.append(total)
+        env.close()
+        scores[env_id] = {"mean": float(np.mean(returns)), "std": float(np.std(returns, ddof=1)), "returns": returns}
+    data = {
+        "what": f"uniformly random actions (action_space.sample(), seeded 0), {episodes} episodes, reset seeds "
+        f"0..{episodes - 1}",
+        "command": "python benchmarks/table1.py --measure-random",
+        "versions": run.versions(),
+        "scores": scores,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=1) + "\n")
+
+
+def performance_profile(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """
+    :param scores: normalised scores ``(n_runs, n_tasks)``
+    :param taus: thresholds
+    :return: at each tau the fraction of all runs on all tasks that score above it (rliable's
+        ``library.score_distributions``; with as many runs on every task, the per-task fractions averaged over tasks)
+    """
+    return (scores[:, :, None] > taus).mean(axis=(0, 1))
+
+
+def performance_profiles(summary: dict[str, Any], path: Path, reps: int) -> bool:
+    """
+    Plot rliable's performance profiles of the aggregate's normalised scores into ``path``: per method, the fraction
+    of runs whose score exceeds tau (:func:`performance_profile`), with a 95% stratified bootstrap band (percentile,
+    as ``rliable.library.create_performance_profile``). One panel per score.
+
+    :return: whether there was anything to plot
+    """
+    if "skipped" in summary:
+        return False
+    keys = list(summary["scores"])
+    fig = Figure(figsize=(6 * len(keys), 4.2))
+    rng = np.random.default_rng(0)
+    for ax, key in zip(fig.subplots(1, len(keys), squeeze=False)[0], keys, strict=True):
+        matrices = {method: np.asarray(scores) for method, scores in summary["normalised_scores"][key].items()}
+        pooled = np.concatenate([m.ravel() for m in matrices.values()])
+        taus = np.linspace(min(0.0, pooled.min()), max(1.0, pooled.max()) * 1.05, 201)
+
+        for method, matrix in matrices.items():
+            boots = np.array([performance_profile(analyze.stratified_resample(matrix, rng), taus) for _ in range(reps)])
+            low, high = np.percentile(boots, [2.5, 97.5], axis=0)
+            color = COLORS.get(method)
+            ax.plot(
+                taus, performance_profile(matrix, taus), color=color, label=f"{method} ({matrix.shape[0]} runs per domain)"
+            )
+            ax.fill_between(taus, low, high, color=color, alpha=0.2, linewidth=0)
+        ax.set_title(f"{summary['scores'][key]}, over {len(summary['envs'])} domain(s)")
+        ax.set_xlabel("normalised score tau (0: random policy, 1: the paper's threshold)")
+        ax.set_ylabel("fraction of runs with score > tau")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return True
+
+
+def plot_curves(results: list[dict[str, Any]], path: Path) -> None:
+    """Plot the seven domains' learning curves (mean ± 1 std across seeds, one line per method) into ``path``."""
+    fig = Figure(figsize=(18, 8.5))
+    axes = fig.subplots(2, 4).ravel()
+    for ax, env in zip(axes, DOMAINS, strict=False):
+        groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
+        for result in results:
+            if result["env"] == env:
+                groups[method_of(result)].append(result)
+        analyze.draw_curves(ax, groups, "std", threshold_for(env), colors=COLORS)
+        ax.set_title(env)
+        if not groups:
+            ax.text(0.5, 0.5, "no finished run yet", transform=ax.transAxes, ha="center", va="center")
+        ax.legend(fontsize="x-small")
+    axes[-1].axis("off")
+    axes[-1].text(
+        0.0,
+        0.5,
+        f"Mean eval return across seeds,\nband ±1 sample std across seeds;\n{mujoco_of(results)}, v5 tasks,\n"
+        f"{STEPS:,} steps, evaluations every {EVAL_FREQ:,};\ndotted: the paper's threshold",
+        transform=axes[-1].transAxes,
+        va="center",
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def alternatives_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]], base: Path) -> str:
+    """
+    :param base: the report's folder (its links are relative to it)
+    :return: rl-zoo3's published TD3 and SAC and this project's TD3 at 300k, beside our final returns at 1M
+    """
+    groups = groups_of(rows)
+    ours = ["qprop", "trpo", "ppo"]
+    td3 = {}
+    summary_path = TD3_REFERENCE / "summary.csv"
+    if summary_path.is_file():
+        with summary_path.open() as file:
+            td3 = {row["env"]: row for row in csv.DictReader(file) if row["method"] == "td3"}
+    match = re.search(r"mujoco ([\w.]+)", (TD3_REFERENCE / "table.md").read_text()) if td3 else None
+    lines = [
+        "| Domain | "
+        + "".join(f"ours: {m}, final (max) at 1M | " for m in ours)
+        + "rl-zoo3 TD3 (theirs) | rl-zoo3 SAC (theirs) | this project's TD3 at 300k: final (max), curve mean |",
+        "|---|" + "---:|" * (len(ours) + 3),
+    ]
+    for env in DOMAINS:
+        name = env.split("-v")[0]
+        cells = []
+        for method in ours:
+            runs = groups.get((env, method), [])
+            finals = mean_std([row["final_return"] for row in runs])
+            cells.append(f"{finals} ({mean_std([row['max_return'] for row in runs])})" if runs else "pending")
+        for algo in ("td3", "sac"):
+            found = ZOO_BENCHMARK.get((algo, f"{name}-v3"))
+            cells.append(f"{found[0]:.1f} ± {found[1]:.1f} ({name}-v3, {found[2]})" if found else "-")
+        reference = td3.get(env)
+        cells.append(
+            f"{float(reference['final_return_mean']):.1f} ({float(reference['max_return_mean']):.1f}), "
+            f"{float(reference['curve_mean_mean']):.1f}"
+            if reference
+            else "-"
+        )
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        f"Ours: v5 tasks, {mujoco_of(results)}, final return (mean of the last 3 evaluations) and max average return, "
+        "mean ± std over seeds. rl-zoo3's (theirs): from "
+        + ZOO_SOURCE
+        + ": one trained agent per row, evaluated after training (n_timesteps: 1M, Humanoid 2M) for about 150,000 "
+        "steps, deterministic; mean ± std of the return over those evaluation episodes (not over seeds). Their tasks "
+        "are the v3 versions (mujoco-py; the file names no MuJoCo version), whose rewards differ in details from v5; "
+        "it has no Reacher row for TD3 or SAC. This project's TD3 at 300k: one seed (0) of SB3's TD3 with rl-zoo3's "
+        "MuJoCo settings on the v5 tasks, "
+        + (f"mujoco {match.group(1)}" if match else "mujoco ?")
+        + f", from [td3_reference/summary.csv]({os.path.relpath(summary_path, base)}) (see "
+        f"[td3_reference.md]({os.path.relpath(DOCS / 'td3_reference.md', base)})); not run for this report.",
+    ]
+    return "\n".join(lines)
+
+
+def constraints_markdown(results: list[dict[str, Any]], path: Path = CONSTRAINTS) -> str:
+    """:return: the constraints file, its install command, and whether the runs' versions match its pins"""
+    text = path.read_text()
+    header = [line.lstrip("# ").rstrip() for line in text.splitlines() if line.startswith("#")]
+    pins = {}
+    for line in text.splitlines():
+        name, sep, version = line.partition("==")
+        if sep and not line.startswith("#"):
+            pins[re.sub(r"[-_.]+", "-", name.strip().lower())] = version.strip()
+    mismatches = set()
+    for result in results:
+        for package, version in result.get("versions", {}).items():
+            pinned = pins.get(re.sub(r"[-_.]+", "-", package.lower()))
+            if pinned is not None and version.split("+")[0] != pinned:
+                mismatches.add(f"{result['name']}: {package} {version} (pinned {pinned})")
+    lines = [
+        f"The package versions of the Table 1 runs are pinned in `{path.relative_to(ROOT)}`. " + " ".join(header[:2]),
+        "",
+        "```bash",
+        *(line for line in header[2:] if line.strip()),
+        "```",
+        "",
+    ]
+    versions = analyze.unique([r.get("versions", {}) for r in results])
+    lines += ["Versions the runs recorded:", ""] + ["- " + ", ".join(f"{k} {v}" for k, v in v.items()) for v in versions]
+    if mismatches:
+        lines += ["", "Runs whose versions differ from the pins:", ""] + [f"- {m}" for m in sorted(mismatches)]
+    elif results:
+        lines += ["", "Every recorded version of a pinned package matches its pin."]
+    return "\n".join(lines)
+
+
+#: How a pending run's CPU seconds are estimated: from the CPU seconds per 1M steps of the finished runs that share
+#: the first of these with it (a test of the finished run's (method, env) and the pending run's).
+BASES: dict[str, Callable[[tuple[str, str], tuple[str, str]], bool]] = {
+    "the same method and domain": lambda done, pending: done == pending,
+    "the other methods on the domain": lambda done, pending: done[1] == pending[1],
+    "the method on the other domains": lambda done, pending: done[0] == pending[0],
+    "all finished runs": lambda done, pending: True,
+}
+
+
+def estimate_cpu_seconds(name: str, per_million: dict[tuple[str, str], list[float]]) -> tuple[float | None, str]:
+    """
+    :param name: a run of the grid
+    :param per_million: the CPU seconds per 1M env steps of the finished runs, by (method, env)
+    :return: the run's estimated CPU seconds (None without any finished run) and its basis (a key of :data:`BASES`)
+    """
+    for basis, shares in BASES.items():
+        values = [v for key, vs in per_million.items() if shares(key, name_domain(name)) for v in vs]
+        if values:
+            return float(np.mean(values)) * STEPS / 1e6, basis
+    return None, "no finished run"
+
+
+def progress_markdown(results: list[dict[str, Any]], results_dir: Path | None) -> str:
+    """:return: the grid in launch order (done, running, pending), its throughput and the core-hours left"""
+    done = {r["name"]: r for r in results}
+    names = grid_names()
+    running = set()
+    if results_dir is not None and (results_dir / "runs").is_dir():
+        running = {
+            p.name
+            for p in (results_dir / "runs").iterdir()
+            if p.is_dir() and not (p / "result.json").is_file() and p.name not in done
+        }
+    per_million: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for result in results:
+        if result.get("cpu_time_s") and result.get("trained_timesteps"):
+            per_million[name_domain(result["name"])].append(result["cpu_time_s"] / result["trained_timesteps"] * 1e6)
+
+    lines = [
+        f"The grid: {len(DOMAINS)} domains x 3 methods (qprop, trpo, ppo) x {len(SEEDS)} seeds, and qprop-paper-code on "
+        f"{' and '.join(PLAN[2][1])} x {len(SEEDS)} seeds: {len(names)} runs of {STEPS:,} env steps, an evaluation "
+        f"(5 deterministic episodes) every {EVAL_FREQ:,} steps. Launch order (run.py runs each command seed-major, "
+        "two runs at a time; from the repository root):",
+        "",
+        "```bash",
+    ]
+    for algos, envs in PLAN:
+        if algos == ["qprop-paper-code"]:
+            lines.append(f"# then the qprop-paper-code line on {' '.join(envs)}, seeds {' '.join(map(str, SEEDS))}")
+        else:
+            lines.append(f"python benchmarks/run.py --algos {' '.join(algos)} --envs {' '.join(envs)} {GRID_OPTIONS}")
+    lines += ["```", ""]
+    status = {name: "done" if name in done else "running" if name in running else "pending" for name in names}
+    counts = {kind: sum(s == kind for s in status.values()) for kind in ("done", "running", "pending")}
+    extra = sorted(set(done) - set(names))
+    lines.append(
+        f"Progress: **{counts['done']} of {len(names)} done**, {counts['running']} running"
+        + (f" (folders without result.json in `{os.path.relpath(results_dir, ROOT)}`)" if running else "")
+        + f", {counts['pending']} pending."
+        + (
+            f" Recorded runs outside the grid (left out of nothing, listed for completeness): {', '.join(extra)}."
+            if extra
+            else ""
+        )
+    )
+    rates = [(r["trained_timesteps"] / r["wall_time_s"], r) for r in results if r.get("trained_timesteps")]
+    if per_million:
+        lines += [
+            "",
+            "Measured throughput of the finished runs (mean ± std over them; env steps per wall-clock second, CPU "
+            "seconds per 1M env steps):",
+            "",
+        ]
+        lines += ["| Method | Domain | Runs | Env steps per wall s | CPU s per 1M steps |", "|---|---|---:|---:|---:|"]
+        for (method, env), values in sorted(
+            per_million.items(), key=lambda item: (DOMAINS.index(item[0][1]), method_sort_key(item[0][0]))
+        ):
+            steps_per_s = [rate for rate, r in rates if name_domain(r["name"]) == (method, env)]
+            lines.append(f"| {method} | {env} | {len(values)} | {mean_std(steps_per_s, 0)} | {mean_std(values, 0)} |")
+    remaining = [(name, *estimate_cpu_seconds(name, per_million)) for name in names if status[name] != "done"]
+    known = [seconds for _, seconds, _ in remaining if seconds is not None]
+    bases = dict.fromkeys([*BASES, "no finished run"], 0)
+    for _, _, basis in remaining:
+        bases[basis] += 1
+    if remaining:
+        lines += [
+            "",
+            f"Left: {len(remaining)} runs (the running ones counted whole), an estimated **{sum(known) / 3600:.1f} "
+            f"core-hours** (each run takes one core; {sum(known) / 3600 / 2:.1f} h of wall-clock on 2 free cores)"
+            + (f" for the {len(known)} runs with an estimate" if len(known) < len(remaining) else "")
+            + ". Each run's estimate is the CPU seconds per 1M steps of the finished runs of, in this order of "
+            "preference: "
+            + "; ".join(f"{basis} ({count} runs)" for basis, count in bases.items() if count)
+            + ". Until the larger domains have finished runs this is a low estimate: a step of Ant or Humanoid costs "
+            "more than one of Reacher, and QProp's critic makes its steps dearer than TRPO's or PPO's.",
+        ]
+    lines += [
+        "",
+        "<details><summary>Every run, in launch order</summary>",
+        "",
+        "| # | Run | Status | Wall s | CPU s |",
+        "|---:|---|---|---:|---:|",
+    ]
+    for i, name in enumerate(names, start=1):
+        result = done.get(name)
+        wall = f"{result['wall_time_s']:.0f}" if result else ""
+        cpu = f"{result['cpu_time_s']:.0f}" if result and result.get("cpu_time_s") else ""
+        lines.append(f"| {i} | {name} | {status[name]} | {wall} | {cpu} |")
+    lines += ["", "</details>"]
+    return "\n".join(lines)
+
+
+def sharding_markdown() -> str:
+    """:return: how to spread the grid over machines and merge their records"""
+    return "\n".join(
+        [
+            "On N machines, give each its share with `--shard K/N` (run K of N takes the grid's runs i, in launch "
+            "order from 0, with i % N == K - 1) and its own results and record folders, e.g. on the second of four:",
+            "",
+            "```bash",
+            f"python benchmarks/run.py --algos trpo ppo --envs {' '.join(LAUNCH_ENVS)} --seeds 0 1 2 --steps {STEPS} "
+            f"--eval-freq {EVAL_FREQ} --shard 2/4 --results benchmarks/results/table1 --record docs/benchmarks/table1/runs_2",
+            "```",
+            "",
+            "then bring the record folders together and analyse them at once; a run found in several folders counts "
+            "once when its results are the same, and the analysis refuses a run with different results in two "
+            "folders (two machines ran it, or it was rerun: keep one):",
+            "",
+            "```bash",
+            "python benchmarks/table1.py --records docs/benchmarks/table1/runs docs/benchmarks/table1/runs_2",
+            "```",
+            "",
+            "A run recorded in a `--record` folder counts as done there, so a command rerun on any machine with the "
+            "same folder resumes the grid.",
+        ]
+    )
+
+
+def report(
+    records: list[Path],
+    report_path: Path,
+    out: Path,
+    results_dir: Path | None = None,
+    reps: int = analyze.BOOTSTRAP_REPS,
+) -> list[Path]:
+    """
+    Write the Table 1 report, summary.csv, aggregate.json and the figures.
+
+    :param records: record folders (or results folders) of the runs, merged by :func:`analyze.load_results`
+    :param results_dir: run.py's results folder of the grid here, to tell running runs from pending ones (optional)
+    :return: the written files
+    """
+    results = [r for r in analyze.load_results(records) if r["env"] in DOMAINS]
+    out.mkdir(parents=True, exist_ok=True)
+    rows = run_rows(results)
+    written = [out / "summary.csv", out / "aggregate.json", out / "curves.png"]
+    write_summary(rows, out / "summary.csv")
+    plot_curves(results, out / "curves.png")
+    references = random_references(out / "random_scores.json")
+    summary = analyze.aggregate(results, references, reps) if results else {"skipped": "no finished run", "left_out": []}
+    for env, info in summary.get("normalisation", {}).items():
+        if env in references:
+            info["source"] = "random policy (random_scores.json) / the paper's threshold"
+    (out / "aggregate.json").write_text(json.dumps(summary, indent=1) + "\n")
+    if performance_profiles(summary, out / "performance_profiles.png", reps):
+        written.append(out / "performance_profiles.png")
+    link = os.path.relpath(out, report_path.parent)  # the report's links to the files in ``out``
+    present = {(row["env"], row["algo"]) for row in rows}
+    missing = [
+        f"{m} on {e}"
+        for m in METHODS
+        for e in DOMAINS
+        if (e, m) not in present and (m != "qprop-paper-code" or e in PLAN[2][1])
+    ]
+    runner_commands = analyze.unique([rerunnable(r["runner_command"], analyze.result_root(r)) for r in results])
+    table_rows = [row for row in analyze.summarize(results) if row["env"] in DOMAINS]
+    table_rows.sort(key=lambda row: (DOMAINS.index(row["env"]), method_sort_key(row["method"])))
+    sections = [
+        "# Table 1: QProp, TRPO and PPO on the seven MuJoCo domains of Gu et al. (2017)",
+        "",
+        "Generated by `python benchmarks/table1.py` from the recorded runs in `docs/benchmarks/table1/runs/` (nothing "
+        "in it is typed by hand; rerun the command to refresh it). Files: "
+        f"[summary.csv]({link}/summary.csv) (one row per run), [aggregate.json]({link}/aggregate.json), "
+        f"[curves.png]({link}/curves.png), [performance_profiles.png]({link}/performance_profiles.png), "
+        f"[random_scores.json]({link}/random_scores.json).",
+        "",
+        "## Plan and progress",
+        "",
+        progress_markdown(results, results_dir),
+        "",
+        "### Many machines",
+        "",
+        sharding_markdown(),
+        "",
+        "## The exact environment",
+        "",
+        constraints_markdown(results),
+        "",
+        "Runner commands of the recorded runs (from the repository root):",
+        "",
+        "```bash",
+        *runner_commands,
+        "```",
+        "",
+        "## Table 1, per domain",
+        "",
+        table1_markdown(rows, results),
+        "",
+        "## Sample efficiency and final return",
+        "",
+        "Per domain and method, over the seeds (analyze.py's table; mean of the evaluation curve: the area under "
+        "the eval-return curve from 0 to the budget over the budget, the sample-efficiency number; final return: "
+        f"the mean of a run's last {analyze.N_FINAL_EVALS} evaluations within the budget, as analyze.py defines it); "
+        f"{mujoco_of(results)}:",
+        "",
+        analyze.markdown_table(table_rows) if table_rows else "No finished run yet.",
+        "",
+        "Each seed (the rows of summary.csv, with the training episodes to threshold and the CPU seconds):",
+        "",
+        per_seed_markdown(rows),
+        "",
+        "## Cost per run",
+        "",
+        cost_markdown(rows, results),
+        "",
+        "## Learning curves",
+        "",
+        f"![Learning curves of the seven domains]({link}/curves.png)",
+        "",
+        analyze.aggregate_markdown(summary).replace("## Aggregate over envs", "## Aggregate over the domains", 1),
+        "Normalisation: 0 is a uniformly random policy's mean return over "
+        f"{RANDOM_EPISODES} episodes of the v5 task (measured once, `python benchmarks/table1.py --measure-random`, "
+        "into random_scores.json), 1 is the paper's threshold of the domain, for every domain alike: fixed ends, so "
+        "the scores do not move as the grid fills in, and a score above 1 is a run past the threshold. The "
+        "probability of improvement does not depend on the normalisation, the IQM and the profiles do. "
+        + (
+            ""
+            if summary.get("probability_of_improvement")
+            else "The probability that QProp improves on TRPO and on PPO waits for QProp's runs (none is in the "
+            "aggregate yet). "
+        )
+        + (
+            "Cells of the grid not in the aggregate yet (no finished run): " + ", ".join(missing) + "."
+            if missing
+            else "Every cell of the grid has finished runs."
+        ),
+        "",
+    ]
+    if (out / "performance_profiles.png").is_file() and "skipped" not in summary:
+        sections += [
+            "Performance profiles (rliable): the fraction of runs whose normalised score exceeds tau, per domain and "
+            "then averaged over the domains, with 95% stratified bootstrap bands:",
+            "",
+            f"![Performance profiles]({link}/performance_profiles.png)",
+            "",
+        ]
+    sections += ["## What users pick instead", "", alternatives_markdown(rows, results, report_path.parent), ""]
+    report_path.write_text("\n".join(sections))
+    return [report_path, *written]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line entry point."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument(
+        "--records",
+        nargs="+",
+        type=Path,
+        default=[DOCS / "table1" / "runs"],
+        help="record folders of run.py --record (or results folders), merged",
+    )
+    parser.add_argument("--report", type=Path, default=DOCS / "table1.md", help="the markdown report")
+    parser.add_argument("--out", type=Path, default=DOCS / "table1", help="folder of summary.csv, aggregate.json, figures")
+    parser.add_argument(
+        "--results",
+        type=Path,
+        default=ROOT / "benchmarks" / "results" / "table1",
+        help="run.py's results folder of the grid on this machine, only to tell running runs from pending ones",
+    )
+    parser.add_argument("--bootstrap-reps", type=int, default=analyze.BOOTSTRAP_REPS, help="bootstrap resamples")
+    parser.add_argument(
+        "--measure-random", action="store_true", help="measure the random policy's scores into OUT/random_scores.json"
+    )
+    args = parser.parse_args(argv)
+    if args.measure_random:
+        measure_random(args.out / "random_scores.json")
+        print(args.out / "random_scores.json")
+        return 0
+    try:
+        written = report(args.records, args.report, args.out, args.results, args.bootstrap_reps)
+    except ValueError as error:
+        raise SystemExit(str(error)) from error
+    for path in written:
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,178 @@
+"""
+Tests of benchmarks/table1.py, the Table 1 report, on synthetic record files with known eval curves: summary.csv's
+values, the merge of record folders (and the refusal of a run with different results in two of them), the report.
+Fast: no training.
+"""
+
+import csv
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.test_analyze import make_result
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))  # table1.py imports its siblings analyze.py and run.py
+
+import table1  # noqa: E402
+
+EVAL_STEPS = list(range(100, 1001, 100))  # make_result's budget 1000, an evaluation every 100 steps
+#: Known eval curves (one return per evaluation) of the synthetic runs, by (method, env, seed).
+CURVES = {
+    # Hopper (threshold 2000): crosses at the 5th evaluation, 500 steps; final = mean(2800, 2900, 2700).
+    ("qprop", "Hopper-v5", 0): [0, 500, 1000, 1500, 2000, 2500, 3000, 2800, 2900, 2700],
+    ("qprop", "Hopper-v5", 1): [0, 0, 2500, 2500, 2500, 2500, 2500, 2500, 2500, 2500],
+    ("trpo", "Hopper-v5", 0): [1000] * 10,  # never crosses
+    ("trpo", "Hopper-v5", 1): [1999] * 9 + [1998],  # just below the threshold
+    ("ppo", "Hopper-v5", 0): [100 * i for i in range(10)],
+    # Reacher (threshold -7): crosses at -7 exactly, at 300 steps.
+    ("trpo", "Reacher-v5", 0): [-40, -20, -7, -6, -5, -5, -5, -5, -5, -4],
+    ("ppo", "Reacher-v5", 0): [-40, -30, -20, -10, -8, -8, -8, -8, -8, -8],
+}
+
+
+def make_record(method: str, env: str, seed: int, curve: list[float] | None = None) -> dict[str, Any]:
+    """:return: a record (run.py's result.json) of the run with eval curve ``curve`` (default: CURVES), one more
+    evaluation past the budget that must not count, and the fields table1.py reads beyond analyze.py's"""
+    result = make_result(method, env, seed)
+    returns = list(CURVES[(method, env, seed)] if curve is None else curve)
+    result["eval"] = {
+        "timesteps": [*EVAL_STEPS, 1100],
+        "mean_returns": [*returns, 1e9],
+        "returns": [[value] for value in [*returns, 1e9]],
+    }
+    result["train_episodes"] = {"timesteps": list(range(50, 1101, 50)), "episodes": list(range(1, 23))}
+    result.update(trained_timesteps=1100, wall_time_s=100.0 + seed, cpu_time_s=80.0 + seed)
+    result["versions"] = {"python": "3.11.7", "mujoco": "4.1.0", "gymnasium": "1.4.0"}
+    return result
+
+
+def write_records(folder: Path, records: list[dict[str, Any]]) -> Path:
+    """Write ``records`` as run.py's --record does: ``folder/<name>.json``, compact."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for record in records:
+        (folder / f"{record['name']}.json").write_text(json.dumps(record, separators=(",", ":")))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The report of the synthetic runs, split over two record folders that share one run, through the command line."""
+    base = tmp_path_factory.mktemp("table1")
+    records = [make_record(*key) for key in CURVES]
+    first = write_records(base / "runs", records[:4])
+    second = write_records(base / "runs_2", records[3:])  # records[3] in both, the same
+    out = base / "docs" / "table1"
+    out.mkdir(parents=True)
+    (out / "random_scores.json").write_text(
+        json.dumps({"scores": {"Hopper-v5": {"mean": 0.0}, "Reacher-v5": {"mean": -40.0}}})
+    )
+    argv = ["--records", str(first), str(second), "--report", str(base / "docs" / "table1.md"), "--out", str(out)]
+    assert table1.main([*argv, "--results", str(base / "none"), "--bootstrap-reps", "200"]) == 0
+    return base / "docs"
+
+
+def test_summary_csv(report: Path) -> None:
+    with (report / "table1" / "summary.csv").open() as file:
+        assert (
+            file.readline().strip() == "env,algo,seed,timesteps,max_return,final_return,curve_mean,steps_to_threshold,wall_s"
+        )
+        file.seek(0)
+        reader = csv.DictReader(file)
+        rows = {(row["algo"], row["env"], int(row["seed"])): row for row in reader}
+    assert set(rows) == set(CURVES)  # the run in both folders once
+    for key, curve in CURVES.items():
+        row, r = rows[key], np.asarray(curve, dtype=float)
+        assert float(row["max_return"]) == pytest.approx(r.max()), key  # the evaluation past the budget left out
+        assert float(row["final_return"]) == pytest.approx(r[-3:].mean()), key
+        # Evaluations every 100 steps up to the budget: (1.5 r_1 + r_2 + ... + r_9 + 0.5 r_10) / 10.
+        assert float(row["curve_mean"]) == pytest.approx((1.5 * r[0] + r[1:-1].sum() + 0.5 * r[-1]) / 10), key
+        assert (row["timesteps"], row["wall_s"]) == ("1100", f"{100.0 + key[2]}")
+    assert rows[("qprop", "Hopper-v5", 0)]["steps_to_threshold"] == "500"
+    assert rows[("qprop", "Hopper-v5", 1)]["steps_to_threshold"] == "300"
+    assert rows[("trpo", "Reacher-v5", 0)]["steps_to_threshold"] == "300"  # -7 reaches -7
+    for key in [("trpo", "Hopper-v5", 0), ("trpo", "Hopper-v5", 1), ("ppo", "Hopper-v5", 0), ("ppo", "Reacher-v5", 0)]:
+        assert rows[key]["steps_to_threshold"] == "", key  # not reached: empty
+    assert [key[1] for key in rows] == sorted((key[1] for key in rows), key=table1.DOMAINS.index)  # the paper's order
+
+
+def test_report(report: Path) -> None:
+    text = (report / "table1.md").read_text()
+    for heading in ("## Plan and progress", "## The exact environment", "## Table 1, per domain", "## Cost per run"):
+        assert heading in text
+    assert "## Aggregate over the domains (rliable statistics)" in text and "## What users pick instead" in text
+    # Table 1's layout: ours (mean ± std over seeds; the threshold with steps and episodes) beside the paper's.
+    assert "| Hopper-v5 | 2000 | ours: qprop | 2 | 2750.0 ± 353.6 | 400 ± 141 steps (8 ± 3 episodes), 2/2 |" in text
+    assert "| Hopper-v5 | 2000 | ours: trpo | 2 | 1499.5 ± 706.4 | not reached (0/2) |" in text
+    assert "| Hopper-v5 | 2000 | paper: TR-c-Q-Prop (Hopper-v1) | - | 2957 | 5945 episodes |" in text
+    assert "| Humanoid-v5 | 2500 | paper: TRPO (Humanoid-v1) | - | 918 | >30000 episodes |" in text
+    assert "| Ant-v5 | 3500 | ours: qprop | 0 | pending | pending |" in text
+    assert "mujoco 4.1.0" in text
+    # Progress: 7 of the 69 runs are in the grid (the synthetic seeds 0 and 1), none running (no results folder).
+    assert "**7 of 69 done**, 0 running, 62 pending." in text
+    assert "| 1 | trpo_Reacher-v5_s0 | done | 100 | 80 |" in text
+    assert "CPU s per 1M steps" in text and "core-hours" in text
+    # The aggregate covers Hopper and Reacher, where TRPO and PPO both ran; QProp did not run Reacher.
+    aggregate = json.loads((report / "table1" / "aggregate.json").read_text())
+    assert aggregate["envs"] == ["Hopper-v5", "Reacher-v5"]
+    assert aggregate["normalisation"]["Reacher-v5"]["low"] == -40.0 and aggregate["normalisation"]["Reacher-v5"]["high"] == -7
+    assert "qprop: no complete run on Reacher-v5" in aggregate["left_out"]
+    assert "Cells of the grid not in the aggregate yet (no finished run): qprop on Ant-v5" in text
+    for name in ("curves.png", "performance_profiles.png"):
+        assert (report / "table1" / name).stat().st_size > 10_000, name
+        assert f"](table1/{name})" in text
+    assert (
+        "td3_reference/summary.csv)" in text and "| 3606.4 ± 4.0 (Hopper-v3, 1M) | 2325.5 ± 1129.7 (Hopper-v3, 1M) |" in text
+    )
+
+
+def test_merge_refuses_conflicting_duplicates(tmp_path: Path) -> None:
+    record = make_record("trpo", "Hopper-v5", 0)
+    changed = {**record, "wall_time_s": 999.0}
+    first = write_records(tmp_path / "a", [record, make_record("ppo", "Hopper-v5", 0)])
+    second = write_records(tmp_path / "b", [record])
+    merged = table1.analyze.load_results([first, second])
+    assert [r["name"] for r in merged] == ["ppo_Hopper-v5_s0", "trpo_Hopper-v5_s0"]
+    # A results folder of run.py (runs/<name>/result.json, indented) holds the same run as its compact record.
+    (tmp_path / "results" / "runs" / record["name"]).mkdir(parents=True)
+    (tmp_path / "results" / "runs" / record["name"] / "result.json").write_text(json.dumps(record, indent=1))
+    assert len(table1.analyze.load_results([first, tmp_path / "results"])) == 2
+    write_records(tmp_path / "c", [changed])
+    with pytest.raises(ValueError, match="trpo_Hopper-v5_s0 has different results in"):
+        table1.analyze.load_results([first, tmp_path / "c"])
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "aggregate.json").write_text('{"envs": []}')  # e.g. the report's folder given by mistake
+    with pytest.raises(ValueError, match=r"aggregate\.json is not a result\.json of run\.py"):
+        table1.analyze.load_results([tmp_path / "d"])
+    with pytest.raises(SystemExit, match="different results"):
+        table1.main(["--records", str(first), str(tmp_path / "c"), "--report", str(tmp_path / "r.md"), "--out", str(tmp_path)])
+
+
+def test_grid_and_profile() -> None:
+    names = table1.grid_names()
+    assert len(names) == len(set(names)) == 69
+    assert names[:3] == ["trpo_Reacher-v5_s0", "ppo_Reacher-v5_s0", "trpo_Swimmer-v5_s0"]
+    assert names[42] == "qprop_Reacher-v5_s0" and names[-1] == "qprop-paper-code_Humanoid-v5_s2"
+    scores = np.array([[0.0, 1.0], [2.0, 3.0]])  # 2 runs x 2 tasks
+    assert table1.performance_profile(scores, np.array([-1.0, 0.5, 2.5, 3.0])).tolist() == [1.0, 0.75, 0.25, 0.0]
+
+
+def test_paper_table_as_printed() -> None:
+    """PAPER_TABLE1 against the paper's text, where it is at hand."""
+    paper = Path("/work/shared/qprop-paper.txt")
+    if not paper.is_file():
+        pytest.skip("the paper's text is not here")
+    rows = {}
+    for line in paper.read_text().splitlines():
+        cells = [cell.strip().strip("*") for cell in line.strip().strip("|").split("|")]
+        if len(cells) == 8 and re.fullmatch(r"-?\d+", cells[1]):
+            rows["Walker2d" if cells[0] == "Walker" else cells[0]] = cells
+    assert len(rows) == 7
+    for domain, (threshold, columns) in table1.PAPER_TABLE1.items():
+        q, t, d = columns["TR-c-Q-Prop"], columns["TRPO"], columns["DDPG"]
+        assert rows[domain][1:] == [threshold, *q, *t, *d], domain
