@@ -30,7 +30,7 @@ def test_dict_observations_refused():
     ("kwargs", "message"),
     [
         (dict(eta_mode="adaptive"), "eta_mode"),
-        (dict(policy_update="ppo"), "policy_update"),
+        (dict(policy_update="a2c"), "policy_update"),
         (dict(analytic_scaling="half"), "analytic_scaling"),
         (dict(qf_batch_size=2000, buffer_size=1000), "qf_batch_size"),
         (dict(qf_updates_ratio=-0.5), "qf_updates_ratio"),

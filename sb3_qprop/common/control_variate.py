@@ -150,6 +150,21 @@ def learning_signal(
     return LearningSignal((signal - signal.mean()) / std, scale)
 
 
+def likelihood_ratio_term(ratio: th.Tensor, signal: th.Tensor, clip_range: float | None = None) -> th.Tensor:
+    """
+    The likelihood-ratio term of the surrogate, mean[ratio_t l_t], or with ``clip_range`` eps PPO's clipped form
+    mean[min(ratio_t l_t, clip(ratio_t, 1 - eps, 1 + eps) l_t)] (Schulman et al., 2017, Eq. 7) with the learning
+    signal l in place of the advantage. Both have the gradient mean[grad ratio_t l_t] at theta_old (ratio 1).
+
+    :param ratio: pi_theta(a_t|s_t) / pi_old(a_t|s_t)
+    :param signal: l_t
+    :param clip_range: PPO's eps, or None for the plain term
+    """
+    if clip_range is None:
+        return (ratio * signal).mean()
+    return th.min(ratio * signal, th.clamp(ratio, 1 - clip_range, 1 + clip_range) * signal).mean()
+
+
 class ControlVariateStats(NamedTuple):
     """Diagnostics of the control variate on one batch (logged every iteration)."""
 

@@ -20,7 +20,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, RolloutBufferSamples, Schedule
-from stable_baselines3.common.utils import explained_variance, get_device, obs_as_tensor
+from stable_baselines3.common.utils import FloatSchedule, explained_variance, get_device, obs_as_tensor
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 from torch.nn import functional as F
@@ -33,6 +33,7 @@ from sb3_qprop.common.control_variate import (
     cross_fitted_eta,
     fold_index,
     learning_signal,
+    likelihood_ratio_term,
     taylor_advantage,
 )
 from sb3_qprop.common.critic import critic_update  # noqa: F401 (imported from here before critic_training existed)
@@ -48,7 +49,7 @@ from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
 SelfQProp = TypeVar("SelfQProp", bound="QProp")
 
-POLICY_UPDATES = ("trpo", "adam")
+POLICY_UPDATES = ("trpo", "adam", "ppo")
 ANALYTIC_SCALINGS = ("consistent", "original")
 NU_METRICS = ("euclidean", "fisher")
 #: nu="auto": time segments of the batch (and groups of replay states) for tr S, the decay of the averages, and the
@@ -104,14 +105,23 @@ class QProp(OnPolicyAlgorithm):
         the same code, for ablations). The adaptive variants choose eta from a single-sample covariance that depends
         on the action, so they are not exactly unbiased.
     :param policy_update: ``"trpo"`` (natural gradient by conjugate gradient, step to the KL bound, backtracking line
-        search on the full surrogate) or ``"adam"`` (``policy_gradient_steps`` Adam steps on the same surrogate)
-    :param target_kl: KL bound of the trust region (paper: 0.01); for ``"adam"``, further steps stop once it is exceeded
+        search on the full surrogate), ``"adam"`` (``policy_gradient_steps`` Adam steps on the same surrogate) or
+        ``"ppo"`` (PPO's clipped surrogate on the learning signal l = A_hat - eta A_bar plus the analytic term, over
+        ``n_epochs`` of minibatches of ``batch_size``, in one loss with V_phi's as SB3's PPO, at ``learning_rate``)
+    :param target_kl: KL bound of the trust region (paper: 0.01); for ``"adam"``, further steps stop once it is
+        exceeded; for ``"ppo"``, the epochs stop once the approximate KL exceeds 1.5 ``target_kl``, as in SB3's PPO
+        (``None``: no early stop, ``"ppo"`` only)
     :param cg_max_steps: Conjugate gradient iterations
     :param cg_damping: Damping added to the Fisher-vector product
     :param line_search_shrinking_factor: Step reduction per line-search iteration
     :param line_search_max_iter: Maximum line-search iterations
     :param policy_learning_rate: Adam learning rate of the actor for ``policy_update="adam"`` (paper: 1e-3, 1e-4)
     :param policy_gradient_steps: Adam steps on the surrogate per iteration for ``policy_update="adam"``
+    :param n_epochs: For ``policy_update="ppo"``: epochs over the batch per iteration
+    :param clip_range: For ``policy_update="ppo"``: the clipping parameter of the likelihood ratio; can be a schedule
+    :param ent_coef: For ``policy_update="ppo"``: entropy coefficient of the loss
+    :param vf_coef: For ``policy_update="ppo"``: value-function coefficient of the loss
+    :param max_grad_norm: For ``policy_update="ppo"``: the maximum norm of the loss's gradient (actor and V_phi)
     :param normalize_advantage: Standardise the learning signal l = A_hat - eta A_bar
     :param analytic_scaling: With ``normalize_advantage``: ``"consistent"`` divides the analytic term by the same
         std as l, so the estimator stays a positive multiple of Eq. 9 (unbiased); ``"original"`` leaves it
@@ -215,13 +225,18 @@ class QProp(OnPolicyAlgorithm):
         gae_lambda: float = 0.97,
         eta_mode: str = "conservative",
         policy_update: str = "trpo",
-        target_kl: float = 0.01,
+        target_kl: float | None = 0.01,
         cg_max_steps: int = 10,
         cg_damping: float = 1e-5,
         line_search_shrinking_factor: float = 0.8,
         line_search_max_iter: int = 15,
         policy_learning_rate: float = 1e-3,
         policy_gradient_steps: int = 1,
+        n_epochs: int = 10,
+        clip_range: float | Schedule = 0.2,
+        ent_coef: float = 0.0,
+        vf_coef: float = 0.5,
+        max_grad_norm: float = 0.5,
         normalize_advantage: bool = True,
         analytic_scaling: str = "consistent",
         qf_learning_rate: float = 1e-3,
@@ -270,6 +285,11 @@ class QProp(OnPolicyAlgorithm):
         self.line_search_max_iter = line_search_max_iter
         self.policy_learning_rate = policy_learning_rate
         self.policy_gradient_steps = policy_gradient_steps
+        self.n_epochs = n_epochs
+        self.clip_range = clip_range
+        self.ent_coef = ent_coef
+        self.vf_coef = vf_coef
+        self.max_grad_norm = max_grad_norm
         self.normalize_advantage = normalize_advantage
         self.analytic_scaling = analytic_scaling
         self.qf_learning_rate = qf_learning_rate
@@ -310,9 +330,9 @@ class QProp(OnPolicyAlgorithm):
             n_steps=n_steps,
             gamma=gamma,
             gae_lambda=gae_lambda,
-            ent_coef=0.0,
-            vf_coef=0.0,  # the value function is fitted separately
-            max_grad_norm=0.0,
+            ent_coef=ent_coef,  # these three: PPO's loss (policy_update="ppo"); the other updates fit V_phi on its own
+            vf_coef=vf_coef,
+            max_grad_norm=max_grad_norm,
             use_sde=False,
             sde_sample_freq=-1,
             rollout_buffer_class=rollout_buffer_class,
@@ -369,10 +389,21 @@ class QProp(OnPolicyAlgorithm):
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"Unknown {name} {getattr(self, name)!r}, expected one of {allowed}")
+        if self.target_kl is None and self.policy_update != "ppo":
+            raise ValueError(f"target_kl=None (no early stop) is for policy_update='ppo' only, got {self.policy_update!r}")
+        if not (_is_count(self.n_epochs)):
+            raise ValueError(f"n_epochs must be an integer >= 1, got {self.n_epochs!r}")
+        if not (callable(self.clip_range) or (_is_number(self.clip_range) and self.clip_range > 0)):
+            raise ValueError(f"clip_range must be a positive float or a schedule, got {self.clip_range!r}")
+        for name in ("ent_coef", "vf_coef"):
+            if not (_is_number(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be a non-negative float, got {getattr(self, name)!r}")
+        if not (_is_number(self.max_grad_norm) and self.max_grad_norm > 0):
+            raise ValueError(f"max_grad_norm must be a positive float, got {self.max_grad_norm!r}")
         positive = [
             "n_steps",
             "batch_size",
-            "target_kl",
+            *(["target_kl"] if self.target_kl is not None else []),
             "cg_max_steps",
             "line_search_max_iter",
             "policy_learning_rate",
@@ -457,7 +488,14 @@ class QProp(OnPolicyAlgorithm):
         qf_params = [param for qf in self.policy.q_networks() for param in qf.parameters()]
         self.qf_optimizer = th.optim.Adam(qf_params, lr=self.qf_learning_rate, fused=True)
         actor_params = [param for _, param in self.policy.actor_named_parameters()]
-        self.actor_optimizer = th.optim.Adam(actor_params, lr=self.policy_learning_rate, fused=True)
+        if self.policy_update == "ppo":
+            # PPO's one Adam over actor and V_phi, at learning_rate (its schedule), as two: Adam is per parameter
+            self.actor_optimizer = self.policy.optimizer_class(  # type: ignore[call-arg]
+                actor_params, lr=self.lr_schedule(1), **self.policy.optimizer_kwargs
+            )
+            self.clip_range = FloatSchedule(self.clip_range)
+        else:
+            self.actor_optimizer = th.optim.Adam(actor_params, lr=self.policy_learning_rate, fused=True)
         # The replay buffer is allocated when learning starts (``_setup_learn``), so that loading a
         # model to evaluate it does not allocate ``buffer_size`` transitions.
 
@@ -752,6 +790,7 @@ class QProp(OnPolicyAlgorithm):
         analytic_scale: float,
         nu: float = 0.0,
         replay_observations: th.Tensor | None = None,
+        clip_range: float | None = None,
     ) -> tuple[th.Tensor, Distribution]:
         """
         L(theta) = (1 - nu) (mean[ratio * l] + c * mean[eta * Q_w(s, mu_theta(s))]) + nu * c * mean_replay[Q_w(s, mu_theta(s))]
@@ -759,11 +798,12 @@ class QProp(OnPolicyAlgorithm):
 
         Its gradient at theta_old is g(nu) of Eq. 17 (times c where l was standardised): the on-policy part is Eq. 9,
         the replay part the deterministic policy gradient on the replay states. With nu = 0 the replay part is not
-        computed.
+        computed. With ``clip_range`` (PPO) each mean[ratio * l] is PPO's mean[min(ratio l, clip(ratio, 1 -+ eps) l)],
+        which has the same gradient at theta_old (ratio 1).
         """
         distribution = self.policy.get_distribution(observations)
         ratio = th.exp(distribution.log_prob(actions) - old_log_prob)
-        objective = (ratio * signal).mean()
+        objective = likelihood_ratio_term(ratio, signal, clip_range)
         if bool((eta != 0).any()):
             mean_actions = distribution.distribution.mean  # type: ignore[attr-defined]
             objective = objective + analytic_scale * (eta * self.policy.qf(observations, mean_actions)).mean()
@@ -775,7 +815,7 @@ class QProp(OnPolicyAlgorithm):
                 # by adding nu times the likelihood-ratio term with mu held fixed (same gradient for log_std, none for mu).
                 normal = distribution.distribution  # type: ignore[attr-defined]
                 log_prob = th.distributions.Normal(normal.mean.detach(), normal.stddev).log_prob(actions).sum(dim=-1)
-                objective = objective + nu * (th.exp(log_prob - old_log_prob) * signal).mean()
+                objective = objective + nu * likelihood_ratio_term(th.exp(log_prob - old_log_prob), signal, clip_range)
         return objective, distribution
 
     def _off_policy_objective(self, replay_observations: th.Tensor, analytic_scale: float) -> th.Tensor:
@@ -1067,6 +1107,93 @@ class QProp(OnPolicyAlgorithm):
         """
         return self.rollout_buffer._get_samples(np.arange(self.rollout_buffer.buffer_size * self.n_envs))
 
+    def _ppo_step(
+        self,
+        actor_params: list[nn.Parameter],
+        rollout_data: RolloutBufferSamples,
+        eta: th.Tensor,
+        taylor_advantages: th.Tensor,
+        nu: float,
+        replay_observations: th.Tensor | None,
+        old_distribution: Distribution,
+    ) -> float:
+        """
+        PPO's update (SB3's ``PPO.train``) with Q-Prop's estimator: ``n_epochs`` over shuffled minibatches of
+        ``batch_size``, each minimising
+
+            -[mean(min(ratio l, clip(ratio) l)) + c mean(eta Q_w(s, mu_theta(s)))] - ent_coef H + vf_coef MSE(V_phi, R)
+
+        (with nu != 0 the on-policy part weighed by 1 - nu and nu c mean_replay[Q_w(s, mu_theta(s))] added, on the
+        minibatch's share of the replay states), gradient norm clipped to ``max_grad_norm`` over actor and V_phi.
+        l = A_hat - eta A_bar, eta and A_bar come from this iteration's critic, computed once for the batch; l is
+        standardised per minibatch, as SB3's PPO standardises the advantage, and c is then the same 1 / std, so the
+        first minibatch's gradient (ratio 1) is Q-Prop's estimator on it, times c. Across epochs only the ratio
+        changes. The clipping bounds the likelihood-ratio term only: the analytic (and off-policy) term keeps pulling
+        mu_theta along grad_a Q_w in every epoch, unclipped, and only ``target_kl``'s early stop (1.5 ``target_kl``
+        of approximate KL, as SB3's) or the number of epochs bounds how far it moves the policy.
+
+        :return: the KL divergence between the old and the new policy on the batch
+        """
+        value_params = self.policy.value_parameters()
+        params = actor_params + value_params
+        optimizers = [self.actor_optimizer, self.policy.optimizer]
+        clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
+        consistent = self.analytic_scaling == "consistent"
+        n_samples = len(rollout_data.advantages)
+        n_minibatches = -(-n_samples // self.batch_size)
+        replay_groups = replay_observations.tensor_split(n_minibatches) if replay_observations is not None else None
+        losses: dict[str, list[float]] = {"pg": [], "value": [], "entropy": [], "clip": [], "kl": []}
+        continue_training = True
+        for _ in range(self.n_epochs):
+            losses["kl"] = []
+            indices = th.as_tensor(np.random.permutation(n_samples), device=eta.device)
+            for group, minibatch in enumerate(indices.split(self.batch_size)):
+                observations, actions = rollout_data.observations[minibatch], rollout_data.actions[minibatch]
+                old_log_prob = rollout_data.old_log_prob[minibatch]
+                normalize = self.normalize_advantage and len(minibatch) > 1
+                signal, scale = learning_signal(
+                    rollout_data.advantages[minibatch], taylor_advantages[minibatch], eta[minibatch], normalize, consistent
+                )
+                replay_group = replay_groups[group] if replay_groups is not None else None
+                objective, distribution = self._surrogate(
+                    observations, actions, old_log_prob, signal, eta[minibatch], scale, nu, replay_group, clip_range
+                )
+                log_ratio = distribution.log_prob(actions) - old_log_prob
+                value_loss = F.mse_loss(rollout_data.returns[minibatch], self.policy.predict_values(observations).flatten())
+                entropy_loss = -distribution.entropy().mean()  # type: ignore[union-attr]
+                loss = -objective + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+                with th.no_grad():
+                    # http://joschu.net/blog/kl-approx.html, as SB3's PPO
+                    approx_kl = ((th.exp(log_ratio) - 1) - log_ratio).mean().item()
+                losses["kl"].append(approx_kl)
+                if self.target_kl is not None and approx_kl > 1.5 * self.target_kl:
+                    continue_training = False
+                    if self.verbose >= 1:
+                        print(f"Early stopping at step {self._n_updates} due to reaching max kl: {approx_kl:.2f}")
+                    break
+                gradients = th.autograd.grad(loss, params)
+                _check_finite(th.cat([g.flatten() for g in gradients]).cpu().numpy(), "PPO gradient", self.num_timesteps)
+                for param, gradient in zip(params, gradients, strict=True):
+                    param.grad = gradient
+                th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
+                for optimizer in optimizers:
+                    optimizer.step()
+                    optimizer.zero_grad(set_to_none=True)
+                losses["pg"].append(-objective.item())
+                losses["value"].append(value_loss.item())
+                losses["entropy"].append(entropy_loss.item())
+                losses["clip"].append(th.mean((th.abs(th.exp(log_ratio.detach()) - 1) > clip_range).float()).item())
+            if not continue_training:
+                break
+        self.logger.record("train/policy_gradient_loss", float(np.mean(losses["pg"])) if losses["pg"] else 0.0)
+        self.logger.record("train/value_loss", float(np.mean(losses["value"])) if losses["value"] else 0.0)
+        self.logger.record("train/entropy_loss", float(np.mean(losses["entropy"])) if losses["entropy"] else 0.0)
+        self.logger.record("train/clip_fraction", float(np.mean(losses["clip"])) if losses["clip"] else 0.0)
+        self.logger.record("train/approx_kl", float(np.mean(losses["kl"])))
+        self.logger.record("train/clip_range", clip_range)
+        with th.no_grad():
+            return kl_divergence(self.policy.get_distribution(rollout_data.observations), old_distribution).mean().item()
+
     def _use_control_variate(self) -> bool:
         return self.eta_mode != "none" and self._n_qf_updates > 0
 
@@ -1084,7 +1211,8 @@ class QProp(OnPolicyAlgorithm):
         policy step, on the buffer with this batch and with the updated actor.
         """
         self.policy.set_training_mode(False)
-        self._update_learning_rate(self.policy.optimizer)
+        ppo = self.policy_update == "ppo"
+        self._update_learning_rate([self.policy.optimizer, self.actor_optimizer] if ppo else self.policy.optimizer)
         assert self.replay_buffer is not None
 
         # 1. Critic first, so that A_bar and the analytic term come from the same Q_w (README, "What differs...", item 1).
@@ -1133,8 +1261,10 @@ class QProp(OnPolicyAlgorithm):
                 replay = (replay_observations, old_replay_distribution)
             success, kl_div = self._trpo_step(actor_params, surrogate, old_distribution, replay)
             self.logger.record("train/is_line_search_success", float(success))
-        else:
+        elif self.policy_update == "adam":
             kl_div = self._adam_step(actor_params, surrogate, old_distribution, observations)
+        else:  # PPO's epochs, V_phi in the same loss
+            kl_div = self._ppo_step(actor_params, rollout_data, eta, taylor_adv, nu, replay_observations, old_distribution)
         self.logger.record("train/nu", nu)
         if old_replay_distribution is not None:
             with th.no_grad():
@@ -1145,10 +1275,10 @@ class QProp(OnPolicyAlgorithm):
             # the next round (buffer with this batch, actor after this step) runs while the next batch is collected
             self._start_critic_round(qf_steps)
 
-        # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO), in train mode.
+        # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO), in train mode; with PPO, in its loss.
         self.policy.set_training_mode(True)
         value_losses = []
-        for _ in range(self.n_value_updates):
+        for _ in range(0 if ppo else self.n_value_updates):
             for batch in self.rollout_buffer.get(self.batch_size):
                 value_loss = F.mse_loss(batch.returns, self.policy.predict_values(batch.observations).flatten())
                 self.policy.optimizer.zero_grad()
@@ -1169,7 +1299,8 @@ class QProp(OnPolicyAlgorithm):
         self.logger.record("train/corr_adv_taylor", stats.correlation)
         self.logger.record("train/cv_variance_ratio", stats.variance_ratio)
         self.logger.record("train/kl_divergence", kl_div)
-        self.logger.record("train/value_loss", float(np.mean(value_losses)) if value_losses else 0.0)
+        if not ppo:
+            self.logger.record("train/value_loss", float(np.mean(value_losses)) if value_losses else 0.0)
         self.logger.record(
             "train/explained_variance",
             explained_variance(self.rollout_buffer.values.flatten(), self.rollout_buffer.returns.flatten()),
@@ -1343,6 +1474,11 @@ def _evenly_spaced(length: int, count: int) -> th.Tensor:
 def _is_weight(value: Any) -> bool:
     """:return: whether ``value`` is a number in [0, 1] (not a bool; NaN is not)"""
     return not isinstance(value, bool) and isinstance(value, (int, float)) and 0 <= value <= 1
+
+
+def _is_number(value: Any) -> bool:
+    """:return: whether ``value`` is a real number (not a bool)"""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 def _is_count(value: Any) -> bool:

@@ -1,0 +1,177 @@
+"""policy_update="ppo": PPO's clipped update (Schulman et al., 2017) on Q-Prop's learning signal and analytic term."""
+
+import copy
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch as th
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
+
+from sb3_qprop import QProp
+from sb3_qprop.common.control_variate import learning_signal
+
+N_STEPS = 128
+NET_ARCH = dict(pi=[16, 16], vf=[16, 16])
+
+
+class _Snapshot(BaseCallback):
+    """Keeps the rollout buffer and the policy's state of the last rollout, before train() changes the policy."""
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.rollout_buffer = copy.deepcopy(self.model.rollout_buffer)
+        self.policy_state = copy.deepcopy(self.model.policy.state_dict())
+
+
+def _qprop_ppo(**kwargs) -> QProp:
+    kwargs = {
+        "n_steps": N_STEPS,
+        "batch_size": 32,
+        "policy_update": "ppo",
+        "learning_rate": 3e-3,
+        "policy_kwargs": dict(net_arch=NET_ARCH),
+        "seed": 0,
+        **kwargs,
+    }
+    return QProp("MlpPolicy", "Pendulum-v1", **kwargs)
+
+
+def _actor_and_value(state: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+    return {name: value for name, value in state.items() if not name.startswith("qf")}
+
+
+@pytest.mark.parametrize("normalize_advantage", [True, False])
+def test_without_control_variate_it_is_sb3_ppo(normalize_advantage):
+    """
+    eta_mode="none", nu=0: on the same policy and batch, in one minibatch (so that the order does not matter), one
+    epoch of QProp's PPO update moves actor and V_phi exactly as SB3's PPO.train() does: the same clipped loss, value
+    loss, entropy bonus, gradient clipping and Adam.
+    """
+    kwargs = dict(n_epochs=1, batch_size=N_STEPS, ent_coef=0.01, vf_coef=0.5, max_grad_norm=0.3, clip_range=0.1)
+    # the critic never trains (learning_starts beyond the run): nothing but the PPO step changes the policy
+    model = _qprop_ppo(eta_mode="none", learning_starts=10_000, normalize_advantage=normalize_advantage, **kwargs)
+    snapshot = _Snapshot()
+    model.learn(N_STEPS, callback=snapshot)
+
+    ppo = PPO("MlpPolicy", "Pendulum-v1", n_steps=N_STEPS, learning_rate=3e-3, policy_kwargs=dict(net_arch=NET_ARCH),
+              normalize_advantage=normalize_advantage, seed=0, **kwargs)  # fmt: skip
+    ppo.policy.load_state_dict(_actor_and_value(snapshot.policy_state), strict=True)
+    ppo.rollout_buffer = snapshot.rollout_buffer
+    ppo.set_logger(configure(None, [""]))
+    ppo.train()
+
+    ours, theirs = _actor_and_value(model.policy.state_dict()), ppo.policy.state_dict()
+    assert ours.keys() == theirs.keys()
+    moved = False
+    for name, value in theirs.items():
+        assert th.allclose(ours[name], value, rtol=1e-5, atol=1e-6), name
+        moved |= not th.equal(value, snapshot.policy_state[name])
+    assert moved
+
+
+def test_first_minibatch_gradient_is_qprops_estimator():
+    """At theta_old (ratio 1, the first minibatch of the first epoch) the PPO objective's gradient is Q-Prop's."""
+    model = _qprop_ppo(eta_mode="standard")
+    with th.no_grad():  # an arbitrary critic, steep enough to matter
+        for param in model.policy.qf.parameters():
+            param.mul_(3.0)
+    estimate = model.estimate_policy_gradient()  # Q-Prop's estimator on a fresh batch (whole-batch normalisation)
+    data = next(model.rollout_buffer.get(batch_size=None))
+    eta, _, _, taylor = model._policy_batch(data.observations, data.actions, data.advantages, "standard")
+    assert bool((eta == 1).all()) and float(taylor.abs().max()) > 0
+    # the whole batch as one minibatch: PPO's per-minibatch standardisation is the estimator's
+    signal, scale = learning_signal(data.advantages, taylor, eta, normalize=True)
+    objective, _ = model._surrogate(data.observations, data.actions, data.old_log_prob, signal, eta, scale, clip_range=0.2)
+    names, params = zip(*model.policy.actor_named_parameters(), strict=True)
+    gradients = th.autograd.grad(objective, params)
+    for name, gradient in zip(names, gradients, strict=True):
+        assert th.allclose(gradient, estimate[name], rtol=1e-5, atol=1e-7), name
+
+
+def test_clipping_bounds_the_likelihood_ratio_term_only():
+    """
+    Away from theta_old, the samples that PPO clips give the likelihood-ratio term no gradient, while the analytic
+    term keeps its full gradient on them: the clipping does not bound it (the early stop on the KL does).
+    """
+    model = _qprop_ppo(eta_mode="standard")
+    with th.no_grad():
+        for param in model.policy.qf.parameters():
+            param.mul_(3.0)
+    model.estimate_policy_gradient()
+    data = next(model.rollout_buffer.get(batch_size=None))
+    eta, signal, scale, _ = model._policy_batch(data.observations, data.actions, data.advantages, "standard")
+    with th.no_grad():
+        model.policy.action_net.bias += 1.0  # move the policy: many ratios leave [0.8, 1.2]
+        ratio = th.exp(model.policy.get_distribution(data.observations).log_prob(data.actions) - data.old_log_prob)
+    clipped = ((ratio > 1.2) & (signal > 0)) | ((ratio < 0.8) & (signal < 0))  # where min() takes the clipped branch
+    assert 0.2 < float(clipped.float().mean()) < 0.9
+    names, params = zip(*model.policy.actor_named_parameters(), strict=True)
+    states, actions, old_log_prob = data.observations[clipped], data.actions[clipped], data.old_log_prob[clipped]
+    zeros = th.zeros(int(clipped.sum()))
+    ratio_term, _ = model._surrogate(states, actions, old_log_prob, signal[clipped], zeros, scale, clip_range=0.2)
+    ratio_gradients = th.autograd.grad(ratio_term, params, allow_unused=True)
+    assert all(gradient is None or float(gradient.abs().max()) == 0 for gradient in ratio_gradients)
+    both, _ = model._surrogate(states, actions, old_log_prob, signal[clipped], eta[clipped], scale, clip_range=0.2)
+    analytic, _ = model._surrogate(states, actions, old_log_prob, th.zeros_like(zeros), eta[clipped], scale)
+    both_gradients, analytic_gradients = th.autograd.grad(both, params), th.autograd.grad(analytic, params)
+    assert float(th.cat([g.flatten() for g in analytic_gradients]).norm()) > 0
+    for name, left, right in zip(names, both_gradients, analytic_gradients, strict=True):
+        assert th.allclose(left, right, rtol=1e-5, atol=1e-8), name
+
+
+@pytest.mark.parametrize("eta_mode", ["conservative", "optimal"])
+def test_ppo_update_learns_and_logs(tmp_path, eta_mode):
+    model = _qprop_ppo(eta_mode=eta_mode, learning_starts=N_STEPS, target_kl=0.02, nu=0.5)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(4 * N_STEPS)
+    progress = pd.read_csv(tmp_path / "progress.csv")
+    for key in ("train/clip_fraction", "train/approx_kl", "train/clip_range", "train/policy_gradient_loss",
+                "train/entropy_loss", "train/value_loss", "train/kl_divergence", "train/nu"):  # fmt: skip
+        assert progress[key].notna().any(), key
+    assert (progress["train/clip_range"].dropna() == 0.2).all()
+    assert (progress["train/nu"].dropna() == 0.5).iloc[1:].all()  # nu from the second iteration, once replay states exist
+    path = tmp_path / "model.zip"
+    model.save(path)
+    loaded = QProp.load(path, env=model.get_env())
+    assert loaded.policy_update == "ppo" and loaded.clip_range(1.0) == 0.2 and loaded.n_epochs == 10
+    loaded.learn(N_STEPS, reset_num_timesteps=False)
+
+
+def test_clip_range_schedule_and_early_stop(tmp_path):
+    kls = {}
+    for target_kl in (None, 1e-6):
+        model = _qprop_ppo(eta_mode="none", clip_range=lambda progress: 0.1 + 0.2 * progress, target_kl=target_kl)
+        model.set_logger(configure(str(tmp_path / str(target_kl)), ["csv"]))
+        model.learn(3 * N_STEPS)
+        progress = pd.read_csv(tmp_path / str(target_kl) / "progress.csv")
+        clip = progress["train/clip_range"].dropna().to_numpy()
+        assert np.all(np.diff(clip) < 0) and clip[0] < 0.3  # the schedule of the progress remaining
+        kls[target_kl] = progress["train/kl_divergence"].dropna().to_numpy()
+    # a KL bound this small stops each iteration at its second minibatch (the first is at ratio 1, KL 0, as in SB3):
+    # one step of 40 (10 epochs of 4 minibatches)
+    assert np.all(kls[1e-6] < 0.1 * kls[None]), kls
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (dict(clip_range=0.0), "clip_range"),
+        (dict(clip_range=-0.2), "clip_range"),
+        (dict(clip_range="0.2"), "clip_range"),
+        (dict(n_epochs=0), "n_epochs"),
+        (dict(n_epochs=2.5), "n_epochs"),
+        (dict(max_grad_norm=0.0), "max_grad_norm"),
+        (dict(ent_coef=-0.01), "ent_coef"),
+        (dict(vf_coef=-1.0), "vf_coef"),
+        (dict(target_kl=None, policy_update="trpo"), "target_kl=None"),
+        (dict(nu="auto", nu_metric="fisher"), "nu_metric='fisher'"),
+    ],
+)
+def test_bad_ppo_parameters(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        _qprop_ppo(**kwargs)
