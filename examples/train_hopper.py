@@ -21,11 +21,13 @@ from stable_baselines3.common.vec_env import VecNormalize
 from sb3_qprop import QProp
 
 
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """:return: the example's command line (default: ``sys.argv[1:]``)"""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Hopper-v5")
     parser.add_argument("--timesteps", type=int, default=200_000)
-    parser.add_argument("--eta-mode", default="conservative", choices=["conservative", "aggressive", "standard", "none"])
+    eta_modes = ["conservative", "aggressive", "standard", "optimal", "none"]
+    parser.add_argument("--eta-mode", default="conservative", choices=eta_modes)
     parser.add_argument("--policy-update", default="trpo", choices=["trpo", "adam"])
     parser.add_argument(
         "--nu",
@@ -45,10 +47,11 @@ def main() -> None:
     parser.add_argument("--eval-freq", type=int, default=10_000)
     parser.add_argument("--output", type=Path, default=Path("runs/hopper"))
     parser.add_argument("--tensorboard", action="store_true", help="also log to tensorboard (needs tensorboard installed)")
-    args = parser.parse_args()
-    th.set_num_threads(1)
-    args.output.mkdir(parents=True, exist_ok=True)
+    return parser.parse_args(argv)
 
+
+def make_model(args: argparse.Namespace) -> tuple[QProp, VecNormalize]:
+    """:return: the example's model on its training env, and the evaluation env"""
     # The settings of hyperparams/qprop.yml for MuJoCo: the trust-region settings are rl-zoo3's tuned TRPO values,
     # and the critic's are the paper's (see docs/benchmarks/results.md for the comparison with the paper's batch of 1000).
     # The estimator is the paper's (nu = 0) unless --nu is given; the YAML's Hopper-v5 entry uses --nu auto.
@@ -77,6 +80,16 @@ def main() -> None:
         verbose=1,
         tensorboard_log=str(args.output / "tb") if args.tensorboard else None,
     )
+    return model, eval_env
+
+
+def main() -> None:
+    args = parse_args()
+    th.set_num_threads(1)
+    args.output.mkdir(parents=True, exist_ok=True)
+    model, eval_env = make_model(args)
+    env = model.get_env()
+    assert isinstance(env, VecNormalize)
     # EvalCallback syncs the VecNormalize statistics of the training env into the eval env.
     eval_callback = EvalCallback(
         eval_env,

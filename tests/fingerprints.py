@@ -87,6 +87,9 @@ SETTINGS: dict[str, Setting] = {
     "twin_critics_smoothing": Setting(dict(policy_kwargs=dict(n_critics=2), target_policy_noise=0.2)),
     "async_fork": Setting(dict(async_critic=True, async_critic_start_method="fork")),
     "vec_normalize_2_envs": Setting(n_envs=2, vec_normalize=True),
+    "eta_optimal": Setting(dict(eta_mode="optimal")),
+    "ppo": Setting(dict(policy_update="ppo", batch_size=16)),
+    "ppo_optimal_nu": Setting(dict(policy_update="ppo", eta_mode="optimal", nu=0.5, off_policy_batch_size=64)),
 }
 
 
@@ -140,7 +143,7 @@ def fingerprint(model: QProp, setting: Setting) -> dict[str, Any]:
         "qf_optimizer": _sha256(_optimizer_chunks(model.qf_optimizer)),
         "value_optimizer": _sha256(_optimizer_chunks(policy.optimizer)),
     }
-    if setting.kwargs.get("policy_update", BASE["policy_update"]) == "adam":
+    if setting.kwargs.get("policy_update", BASE["policy_update"]) in ("adam", "ppo"):
         hashes["actor_optimizer"] = _sha256(_optimizer_chunks(model.actor_optimizer))
     summaries = {
         **_group_summaries("actor", [param for _, param in policy.actor_named_parameters()]),
