@@ -324,7 +324,7 @@ def test_sampler_covers_the_paper_sweep(monkeypatch):
         "target_kl": (0.1, 0.01, 0.001),
         "qf_learning_rate": (1e-3, 1e-4),  # for the paper's critic; TD3's has its own
         "qf_updates_ratio": (0.1, 0.5, 1.0),
-        "eta_mode": ("conservative", "aggressive", "standard"),
+        "eta_mode": ("conservative", "aggressive", "standard", "optimal"),
         "critic": ("paper", "td3"),
         "nu": ("0.0", "0.2", "0.5", "1.0", "auto"),
         "nu_metric": ("step", "euclidean"),  # for nu="auto"; "step" is None, valid with TRPO and with Adam
@@ -334,7 +334,7 @@ def test_sampler_covers_the_paper_sweep(monkeypatch):
     td3 = sample_qprop_params(optuna.trial.FixedTrial({**study.trials[0].params, "critic": "td3", "nu": "0.5"}), 1, 1, {})
     assert td3["nu"] == 0.5 and td3["policy_kwargs"]["n_critics"] == 2 and td3["qf_learning_rate"] == 3e-4
     assert convert_qprop_params({"critic": "td3", "nu": "auto"})["nu"] == "auto"
-    for policy_update in ("trpo", "adam"):  # every sampled metric is valid with either step of the YAML
+    for policy_update in ("trpo", "adam", "ppo"):  # every sampled metric is valid with every step of the YAML
         for metric, expected in (("step", None), ("euclidean", "euclidean")):
             params = convert_qprop_params({"nu": "auto", "nu_metric": metric})
             assert params["nu_metric"] == expected

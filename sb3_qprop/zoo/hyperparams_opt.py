@@ -65,14 +65,14 @@ def sample_qprop_params(trial: optuna.Trial, n_actions: int, n_envs: int, additi
         "n_steps": trial.suggest_categorical("n_steps", n_steps_choices()),
         "target_kl": trial.suggest_categorical("target_kl", [0.1, 0.01, 0.001]),
         "qf_updates_ratio": trial.suggest_categorical("qf_updates_ratio", [0.1, 0.5, 1.0]),
-        "eta_mode": trial.suggest_categorical("eta_mode", ["conservative", "aggressive", "standard"]),
+        "eta_mode": trial.suggest_categorical("eta_mode", ["conservative", "aggressive", "standard", "optimal"]),
         "critic": trial.suggest_categorical("critic", list(CRITIC_PRESETS)),
         "nu": trial.suggest_categorical("nu", NU_CHOICES),
     }
     if params["critic"] == "paper":
         params["qf_learning_rate"] = trial.suggest_categorical("qf_learning_rate", [1e-3, 1e-4])
     if params["nu"] == "auto":
-        # "step": the policy step's own metric (nu_metric=None), valid with either policy_update of the YAML
+        # "step": the policy step's own metric (nu_metric=None), valid with every policy_update of the YAML
         params["nu_metric"] = trial.suggest_categorical("nu_metric", ["step", "euclidean"])
     return convert_qprop_params(params)
 
