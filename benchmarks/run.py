@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 import yaml
 from machine import cpu_model
+from train_log import parse_tables
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_RESULTS = ROOT / "benchmarks" / "results"
@@ -62,6 +63,22 @@ ABLATION_VARIANTS = {
     "aggressive": ["eta_mode:'aggressive'"],
     "original-scaling": ["eta_mode:'conservative'", "analytic_scaling:'original'"],
 }
+
+#: The per-iteration training diagnostics that go into every result.json (``train_log``), where the run logged them.
+TRAIN_LOG_KEYS = (
+    "train/eta_optimal_mean",
+    "train/eta_optimal_std",
+    "train/eta_active_fraction",
+    "train/corr_adv_taylor",
+    "train/cv_variance_ratio",
+    "train/nu",
+    "train/kl_divergence",
+    "train/kl_divergence_loss",  # sb3-contrib TRPO's name of it
+    "train/clip_fraction",
+    "train/approx_kl",
+    "train/std",
+    "train/explained_variance",
+)
 
 #: Distributions whose versions go into every result.json.
 PACKAGES = ["torch", "stable-baselines3", "sb3-contrib", "rl-zoo3", "gymnasium", "mujoco", "sb3-qprop", "numpy"]
@@ -298,6 +315,22 @@ def read_monitor(log_dir: Path) -> tuple[dict[str, list], int]:
     }, n_envs
 
 
+def train_log(run_dir: Path) -> dict[str, list[float | None]]:
+    """
+    :return: from the tables SB3's logger printed into the run's ``stdout.log``: ``time/total_timesteps`` of every
+        table with training values, and each of :data:`TRAIN_LOG_KEYS` that the run logged, per table (None where a
+        table lacks it)
+    """
+    path = run_dir / "stdout.log"
+    tables = parse_tables(path.read_text(errors="replace")) if path.is_file() else []
+    tables = [table for table in tables if "time/total_timesteps" in table and any(k.startswith("train/") for k in table)]
+    log: dict[str, list[float | None]] = {"time/total_timesteps": [table["time/total_timesteps"] for table in tables]}
+    for key in TRAIN_LOG_KEYS:
+        if any(key in table for table in tables):
+            log[key] = [table.get(key) for table in tables]
+    return log
+
+
 def collect_result(
     run: RunSpec,
     run_dir: Path,
@@ -347,6 +380,7 @@ def collect_result(
             "ep_lengths": evaluations["ep_lengths"].tolist(),
         },
         "train_episodes": episodes,
+        "train_log": train_log(run_dir),
         "wall_time_s": wall_time,
         # user + system CPU seconds of the zoo process and the processes it waited for (a critic process included)
         "cpu_time_s": cpu_time,
@@ -465,6 +499,21 @@ def finish(running: Running, args: argparse.Namespace) -> dict[str, Any] | None:
     return result
 
 
+def backfill_train_log(run_dir: Path, record: Path | None) -> None:
+    """Add ``train_log`` (from the run's ``stdout.log``) to a finished run's result.json, and its record, that lack it."""
+    result_path = run_dir / "result.json"
+    if not result_path.is_file():
+        return
+    result = json.loads(result_path.read_text())
+    if "train_log" in result:
+        return
+    result["train_log"] = train_log(run_dir)
+    write_json(result_path, result)
+    if record is not None and (record / f"{run_dir.name}.json").is_file():
+        write_json(record / f"{run_dir.name}.json", result, compact=True)
+    log(f"train_log added to {run_dir.name}")
+
+
 def check_existing(run: RunSpec, result_path: Path, args: argparse.Namespace) -> None:
     """Warn when a kept result was run with other settings than the ones asked for now."""
     with result_path.open() as file:
@@ -529,6 +578,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--shard", default=None, metavar="K/N", help="run only shard K of N of the grid (see above)")
     parser.add_argument("--dry-run", action="store_true", help="print the runs and their commands, run nothing")
+    parser.add_argument(
+        "--backfill-train-log",
+        action="store_true",
+        help="add train_log to the finished runs' result.json (and records) that were written without it, run nothing",
+    )
     args = parser.parse_args(argv)
 
     try:
@@ -539,6 +593,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         for run in runs:
             print(f"{run.name}: {shlex.join(zoo_command(run, runs_dir / run.name, args))}")
+        return 0
+    if args.backfill_train_log:
+        for run in runs:
+            backfill_train_log(runs_dir / run.name, args.record)
         return 0
 
     runs_dir.mkdir(parents=True, exist_ok=True)

@@ -219,6 +219,8 @@ def test_record_counts_as_done(tmp_path: Path) -> None:
     run_script("run.py", *args, "--results", str(tmp_path / "first"), "--record", str(record))
     recorded = json.loads((record / f"trpo_{ENV_ID}_s0.json").read_text())
     assert recorded["cpu_time_s"] > 0
+    steps = recorded["train_log"]["time/total_timesteps"]  # the training tables printed by SB3's logger
+    assert len(steps) >= 2 and len(recorded["train_log"]["train/explained_variance"]) == len(steps)
     assert recorded["eval"]["timesteps"] == [500, 1000, 1500]
     process = run_script("run.py", *args, "--results", str(tmp_path / "second"), "--record", str(record))
     assert "1 done before, 0 to run" in process.stdout
