@@ -4,29 +4,36 @@ async_critic: the critic trained in its own process while the next batch is coll
 What is checked: a round in the critic process computes exactly what the synchronous round computes from the same state
 and draws; the order of the iteration (one batch of lag, the actor of the round's start); the same seed gives the same
 parameters (also across start methods and split learn() calls); errors of the critic process surface with their
-message; no process is left after learn() returns or raises (KeyboardInterrupt included), or after the model is
-garbage collected; save/load.
+message; a critic process that dies or hangs while starting raises a clear error (scripts run in a subprocess, so
+that no test can hang); no process is left after learn() returns or raises (KeyboardInterrupt included, which stops a
+round at once and keeps the held-back batch), or after the model is garbage collected; the critic process writes
+nothing in the shared replay buffer; what learn() refuses before it changes anything (a model on a GPU, a replay
+buffer larger than the memory); save/load.
 """
 
 import copy
 import gc
 import multiprocessing
 import os
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3.common.buffers import NStepReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_qprop import QProp, QPropPolicy
+from sb3_qprop.common import async_critic
 from sb3_qprop.common.async_critic import CriticProcess, _process_exists
 from sb3_qprop.qprop import qprop as qprop_module
 
@@ -323,6 +330,46 @@ def test_no_process_after_interrupt(error):
     model.learn(64, reset_num_timesteps=False)  # and training goes on
 
 
+@pytest.mark.parametrize("twice", [False, True], ids=["once", "twice"])
+def test_interrupt_while_waiting_for_a_round(monkeypatch, twice):
+    """
+    Ctrl-C while train() waits for a round that would run for minutes: learn() stops at once (the round is terminated,
+    not waited for), and the batch held back during the round is in the replay buffer, also when a second Ctrl-C cuts
+    the stop short.
+    """
+    monkeypatch.setattr(SlowInCriticProcess, "main_pid", os.getpid())
+    interrupted_at = []
+    wait = CriticProcess.wait
+
+    def interrupted_wait(self: CriticProcess) -> async_critic.RoundResult:
+        def interrupt() -> None:
+            interrupted_at.append(time.monotonic())
+            os.kill(os.getpid(), signal.SIGINT)
+
+        threading.Timer(0.3, interrupt).start()
+        return wait(self)  # the round never ends: the SIGINT comes during the wait
+
+    monkeypatch.setattr(CriticProcess, "wait", interrupted_wait)
+    if twice:
+        stop = async_critic._stop_process
+
+        def interrupted_stop(process: multiprocessing.process.BaseProcess, connection) -> None:
+            stop(process, connection)
+            raise KeyboardInterrupt  # a second Ctrl-C while close() waits for the process
+
+        monkeypatch.setattr(async_critic, "_stop_process", interrupted_stop)
+    spy = ProcessSpy()
+    model = QProp(SlowInCriticProcess, "Pendulum-v1", seed=0, **SMALL)
+    with pytest.raises(KeyboardInterrupt):
+        model.learn(4 * 64, callback=spy)
+    stopped_after = time.monotonic() - interrupted_at[0]
+    assert model.num_timesteps == 2 * 64 and model._n_qf_updates == 0  # interrupted at the wait for the first round
+    assert model.replay_buffer.size() == 2 * 64  # batch 2, held back during that round, is in the buffer
+    assert stopped_after < async_critic.STOP_TIMEOUT / 2  # terminated, not given STOP_TIMEOUT to end the round
+    _assert_gone(spy.processes)
+    assert model._critic_process is None and model._staged_transitions is None
+
+
 def test_callback_stop_ends_the_round():
     spy = ProcessSpy(stop_at=2 * 64 + 10)
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL).learn(4 * 64, callback=spy)
@@ -341,6 +388,17 @@ def test_process_stopped_on_garbage_collection():
     del model
     gc.collect()
     assert not process.is_alive() and process.exitcode is not None
+
+
+def test_state_that_does_not_pickle_raises_as_it_is():
+    """With spawn the state goes down the pipe after the start: what does not pickle raises, and the child is stopped."""
+    model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
+    model._make_replay_buffer()
+    model.replay_buffer.lock = threading.Lock()  # an attribute of the replay buffer that pickle refuses
+    settings = model._critic_settings()
+    with pytest.raises(TypeError, match=r"cannot pickle '_thread\.lock' object"):
+        CriticProcess(model.policy, model.qf_optimizer, model.replay_buffer, settings, True, "spawn")
+    assert not [child for child in multiprocessing.active_children() if child.name == "QProp critic"]
 
 
 @pytest.mark.parametrize("start_method", ["fork", "forkserver"])
@@ -396,6 +454,87 @@ def test_process_exits_when_the_main_process_dies(when):
     assert not _process_exists(pid)
 
 
+# The critic process dies or hangs while it starts. The kill and the hang come before the heavy imports, at the start
+# of the child's import of the script, so that the case costs little more than the script's own imports.
+STARTUP_SCRIPT = """
+import os, signal, sys, time
+
+CASE, START_METHOD = sys.argv[1], sys.argv[2]
+if __name__ == "__mp_main__":  # the critic process importing this script again
+    if CASE == "killed":
+        os.kill(os.getpid(), signal.SIGKILL)  # as the kernel's OOM killer would
+    if CASE == "stuck":
+        time.sleep(600)
+
+from sb3_qprop import QProp
+from sb3_qprop.common import async_critic
+
+async_critic.STARTUP_TIMEOUT = 2.0 if CASE == "stuck" else 120.0
+
+
+def train():
+    kwargs = dict(n_steps=64, learning_starts=64, buffer_size=1000, async_critic=True, seed=0)
+    QProp("MlpPolicy", "Pendulum-v1", async_critic_start_method=START_METHOD, **kwargs).learn(3 * 64)
+
+
+if CASE == "no_guard" or __name__ == "__main__":  # no_guard: trains at import time, in the critic process too
+    train()
+"""
+
+
+def _marked_processes(marker: str) -> list[int]:
+    """:return: the pids of the live processes whose environment holds ``marker`` (a script and its descendants)"""
+    pids = []
+    for entry in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{entry}/environ", "rb") as file:
+                if marker.encode() in file.read().split(b"\0") and _process_exists(int(entry)):
+                    pids.append(int(entry))
+        except (OSError, ValueError):  # not a process, gone, or not ours
+            pass
+    return pids
+
+
+@pytest.mark.parametrize(
+    ("case", "start_method", "message"),
+    [
+        ("no_guard", "spawn", r"exited with code 1 while it was starting.*train\.py\) again.*__name__ == '__main__'.*'fork'"),
+        ("no_guard", "forkserver", r"exited with code 1 while it was starting.*__name__ == '__main__'.*'fork'"),
+        ("stdin", "spawn", r"'.*<stdin>' is not a file .*Run the script from its file.*'fork'"),
+        ("killed", "spawn", r"exited with code -9 \(killed by SIGKILL.*while it was starting.*'fork'"),
+        ("stuck", "spawn", r"not ready for its first round within 2 s .*STARTUP_TIMEOUT.*terminated.*'fork'"),
+    ],
+    ids=["no_guard", "no_guard_forkserver", "stdin", "killed", "stuck"],
+)
+def test_failed_start_up_raises(tmp_path, case, start_method, message):
+    """
+    A critic process that dies while starting (a script without the main guard, a script read from stdin, a kill) or
+    does not start in time: learn() raises, within seconds, a RuntimeError naming the cause and the remedy, and no
+    process is left. (Before: Process.start() blocked forever writing the 200 KB of start arguments to a dead child.)
+    """
+    script = tmp_path / "train.py"
+    script.write_text(STARTUP_SCRIPT)
+    marker = f"QPROP_STARTUP_TEST={uuid.uuid4().hex}"
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": f"{repo}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    env[marker.split("=")[0]] = marker.split("=")[1]
+    stdin = case == "stdin"
+    command = [sys.executable, "-" if stdin else str(script), case, start_method]
+    try:
+        text = STARTUP_SCRIPT if stdin else None
+        result = subprocess.run(command, input=text, capture_output=True, text=True, cwd=tmp_path, env=env, timeout=240)
+    finally:
+        deadline = time.monotonic() + 10  # multiprocessing's resource tracker exits after the script
+        while (left := _marked_processes(marker)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        for pid in left:  # the test's own leftovers (a hang before the fix), not to outlive it
+            os.kill(pid, signal.SIGKILL)
+    errors = [line for line in result.stderr.splitlines() if line.startswith("RuntimeError: QProp")]
+    assert result.returncode == 1 and errors, result.stderr[-3000:]
+    assert re.search(message, errors[-1]), errors[-1]
+    assert not left, "processes left running"
+
+
 def test_learn_refused_while_a_child_imports_the_main_module(monkeypatch):
     monkeypatch.setattr(multiprocessing.current_process(), "_inheriting", True, raising=False)
     model = QProp("MlpPolicy", "Pendulum-v1", **SMALL)
@@ -419,6 +558,16 @@ def test_gpu_refused(monkeypatch):
     monkeypatch.setattr(qprop_module, "get_device", lambda device: th.device("cuda"))
     with pytest.raises(ValueError, match="async_critic needs device='cpu'"):
         QProp("MlpPolicy", "Pendulum-v1", async_critic=True, device="cuda")
+
+
+def test_learn_refuses_a_model_loaded_onto_a_gpu(tmp_path):
+    """load() restores async_critic=True with device="auto": learn() checks the device, before it changes anything."""
+    QProp("MlpPolicy", "Pendulum-v1", **SMALL).save(tmp_path / "model")
+    model = QProp.load(tmp_path / "model", env=make_vec_env("Pendulum-v1", n_envs=1, seed=0))
+    model.device = th.device("cuda")  # as QProp.load(path) gives on a machine with a GPU
+    with pytest.raises(ValueError, match=r"async_critic needs device='cpu' .*but the model is on cuda.*device='cpu'"):
+        model.learn(64)
+    assert model.num_timesteps == 0 and model.replay_buffer is None and model._staged_transitions is None
 
 
 # ------------------------------------------------------------------ save, load, replay buffer
@@ -470,3 +619,71 @@ def test_loaded_replay_buffer_moves_to_shared_memory(tmp_path, buffer_size):
     if buffer_size > 4 * 64:  # the loaded rows came along into shared memory, and the new batch after them
         assert np.array_equal(model.replay_buffer.observations[:rows], source.replay_buffer.observations[:rows])
     assert model._n_qf_updates == 32
+
+
+def test_replay_buffer_larger_than_the_memory_refused(monkeypatch):
+    """The shared replay buffer takes its full size at once: learn() checks it against the memory available, first."""
+    monkeypatch.setattr(async_critic, "_available_memory", lambda: 1000, raising=False)
+    model = QProp("MlpPolicy", "Pendulum-v1", **SMALL)
+    message = r"async_critic: the replay buffer \(buffer_size=10000, n_envs=1\) needs .* in full .*only 0.00 GB of memory"
+    with pytest.raises(ValueError, match=message + r".*Lower buffer_size or pass async_critic=False"):
+        model.learn(64)
+    assert model.replay_buffer is None and model.num_timesteps == 0 and model._staged_transitions is None
+
+
+def test_critic_process_does_not_write_the_replay_buffer(monkeypatch):
+    """
+    SB3's NStepReplayBuffer sets ``timeouts[pos - 1]`` during each sampling call and restores it. The critic process
+    samples a private copy of ``timeouts``: the shared one never changes during its round, also while the main process
+    samples (before, the two could interleave and leave the row set). The round itself is the synchronous one
+    (test_round_in_critic_process_equals_train_critic, n_step).
+    """
+    main_pid = os.getpid()
+    normalize_reward = NStepReplayBuffer._normalize_reward
+
+    def slow_in_critic_process(reward: np.ndarray, env: VecNormalize | None = None) -> np.ndarray:
+        if os.getpid() != main_pid:  # inside the critic process's sampling call (inherited by fork)
+            time.sleep(0.3)
+        return normalize_reward(reward, env)
+
+    monkeypatch.setattr(NStepReplayBuffer, "_normalize_reward", staticmethod(slow_in_critic_process))
+    kwargs = dict(replay_buffer_class=NStepReplayBuffer, replay_buffer_kwargs=dict(n_steps=3), async_critic=False)
+    model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **{**SMALL, **kwargs})
+    model.learn(3 * 64)
+    replay_buffer = model.replay_buffer
+    assert not replay_buffer.dones[replay_buffer.pos - 1].any()  # sampling sets timeouts[pos - 1] there
+    process = CriticProcess(model.policy, model.qf_optimizer, replay_buffer, model._critic_settings(), True, "fork")
+    try:
+        timeouts = replay_buffer.timeouts.tobytes()  # now a view of the shared array
+        process.start_round(model.policy, model.qf_optimizer, 0, 8, replay_buffer, None, 3 * 64)  # one sampling call
+        waiter = threading.Thread(target=process.wait)
+        waiter.start()
+        checks, changed = 0, 0
+        while waiter.is_alive():  # until the round's answer (at least the 0.3 s of the critic process's sampling)
+            changed += replay_buffer.timeouts.tobytes() != timeouts
+            checks += 1
+            replay_buffer.sample(8)  # the main process samples too (and restores the row)
+        waiter.join()
+        assert not process.busy  # the round ended
+    finally:
+        process.close()
+    assert checks > 10
+    assert changed == 0 and replay_buffer.timeouts.tobytes() == timeouts
+
+
+class WritingReplayBuffer(ReplayBuffer):
+    """A replay buffer whose sampling writes one of its arrays (and undoes it), as NStepReplayBuffer does timeouts."""
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None):
+        self.rewards[self.pos - 1] += 1.0
+        self.rewards[self.pos - 1] -= 1.0
+        return super()._get_samples(batch_inds, env)
+
+
+def test_replay_buffer_whose_sampling_writes_refused():
+    """The critic process's views of the shared replay buffer are read-only: a sampling that writes raises, clearly."""
+    model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **{**SMALL, "replay_buffer_class": WritingReplayBuffer})
+    with pytest.raises(ValueError, match=r"sampling WritingReplayBuffer writes the replay buffer's arrays .*=False"):
+        model.learn(3 * 64)
+    model.async_critic = False
+    model.learn(64, reset_num_timesteps=False)  # fine in the main process
