@@ -25,7 +25,14 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_qprop.common.async_critic import START_METHODS, CriticProcess, StagedTransitions
+from sb3_qprop.common.async_critic import (
+    START_METHODS,
+    CriticProcess,
+    StagedTransitions,
+    check_device,
+    check_main_module,
+    check_shared_memory,
+)
 from sb3_qprop.common.control_variate import (
     ETA_MODES,
     control_variate_stats,
@@ -185,14 +192,19 @@ class QProp(OnPolicyAlgorithm):
         last iteration of ``learn()`` ends before ``learn()`` returns, and the first policy step of a ``learn()`` call
         uses the critic as it is. The critic process draws its minibatches (and target smoothing noise) from its own
         generators, seeded at every round from the model's numpy generator: the same seed gives the same result. The
-        model must be on the CPU, and the replay buffer is kept in shared memory (/dev/shm). Outside ``learn()``
-        (a direct call of ``train()``) the critic trains in the main process. See docs/qprop.md.
+        model must be on the CPU (``learn()`` checks it; load with ``device="cpu"``). The replay buffer is kept in
+        shared memory (/dev/shm), which takes its full size (``buffer_size`` transitions: 5.6 GB for 1e6 of
+        Humanoid-v5's, 0.2 GB of Hopper-v5's) at the first critic round, however little of it is filled; ``learn()``
+        checks first that /dev/shm and the available memory hold it. Outside ``learn()`` (a direct call of
+        ``train()``) the critic trains in the main process. See docs/qprop.md.
     :param async_critic_start_method: How the critic process is started (``multiprocessing``): ``"spawn"`` (default:
         safe where the main process runs threads; it imports the main module again, so a script that trains at import
         time must do so under ``if __name__ == "__main__":``), ``"forkserver"`` or ``"fork"`` (starts at once; the
         critic process then runs torch with one thread, as PyTorch's DataLoader workers do, but fork is unsafe where
         other threads of the main process hold locks). One process per ``learn()`` call, started at its first critic
-        round, stopped when ``learn()`` returns or raises.
+        round, stopped when ``learn()`` returns or raises. A process that dies while starting, or is not ready within
+        ``sb3_qprop.common.async_critic.STARTUP_TIMEOUT`` seconds (120; a script may set it), raises a RuntimeError
+        that names the likely cause.
     :param replay_buffer_class: Replay buffer class (``ReplayBuffer`` or a subclass). With SB3's
         ``NStepReplayBuffer`` the critic learns from n-step returns, bootstrapping with the samples' gamma^n; its
         ``gamma`` defaults to the model's and may not differ from it.
@@ -313,11 +325,8 @@ class QProp(OnPolicyAlgorithm):
         self.replay_buffer_class = replay_buffer_class
         self.replay_buffer_kwargs = replay_buffer_kwargs or {}
         self._check_hyperparameters()
-        if async_critic and get_device(device).type != "cpu":
-            raise ValueError(
-                f"async_critic needs device='cpu' (the critic process shares CPU tensors), got device={device!r} "
-                f"({get_device(device)})"
-            )
+        if async_critic:
+            check_device(get_device(device), requested=device)  # and in learn(): load() restores device="auto"
         self._check_policy_class(policy)
         env = maybe_make_env(env, verbose)
         if env is not None:
@@ -1421,7 +1430,9 @@ class QProp(OnPolicyAlgorithm):
         """
         SB3's ``learn()``. With ``async_critic`` the critic process is started at the first critic round and stopped
         (terminated if a round is still running) when ``learn()`` returns or raises, KeyboardInterrupt included;
-        transitions still held back from the replay buffer are added to it then.
+        transitions still held back from the replay buffer are added to it then (also if a second KeyboardInterrupt
+        cuts the stop short). Before anything changes, it checks that async_critic can run: the model on the CPU, a
+        main module that a "spawn" or "forkserver" child can import again, room for the shared replay buffer.
         """
         learn = partial(
             super().learn,
@@ -1440,14 +1451,26 @@ class QProp(OnPolicyAlgorithm):
                 f"method {self.async_critic_start_method!r}): train under `if __name__ == '__main__':`, or pass "
                 "async_critic_start_method='fork'."
             )
+        check_device(self.device)
+        check_main_module(self.async_critic_start_method)
+        replay_buffer = self.replay_buffer
+        if replay_buffer is None:  # made here as _setup_learn would make it, to check its size before anything changes
+            self._make_replay_buffer()
+        try:
+            check_shared_memory(self.replay_buffer)  # type: ignore[arg-type]
+        except ValueError:
+            self.replay_buffer = replay_buffer
+            raise
         self._staged_transitions = StagedTransitions()
         try:
             return learn()
         finally:
             staged, self._staged_transitions = self._staged_transitions, None
-            self._close_critic_process()
-            if self.replay_buffer is not None:
-                staged.flush(self.replay_buffer)  # a batch cut short (a callback stopped learn(), an error)
+            try:
+                self._close_critic_process()
+            finally:  # also after a second KeyboardInterrupt during the stop: the process's round is never adopted
+                if self.replay_buffer is not None:
+                    staged.flush(self.replay_buffer)  # a batch cut short (a callback stopped learn(), an error)
 
 
 def _new_async_critic_stats() -> dict[str, Any]:
