@@ -152,7 +152,8 @@ def rerunnable(command: str, root: str | None = None) -> str:
         that ran it, e.g. ``/venv/bin/python -m sb3_qprop.zoo train ... -f /repo/benchmarks/results/runs/NAME``
     :param root: the repository root it ran in (default: :func:`guess_root`)
     :return: the command as a reader runs it from the repository root: the interpreter as ``python``, the paths
-        under ``root`` (also as ``--option=PATH``) relative to it, everything else unchanged
+        under ``root``, or under this checkout's root, (also as ``--option=PATH``) relative to it, everything else
+        unchanged
     """
     words = shlex.split(command)
     if not words:
@@ -162,8 +163,10 @@ def rerunnable(command: str, root: str | None = None) -> str:
         words[0] = "python"
 
     def relative(path: str) -> str:
-        if root and Path(path).is_absolute() and Path(path).is_relative_to(root):
-            return str(Path(path).relative_to(root))
+        # the root the run ran in, or this checkout's (a grid run from a second worktree into this one's folders)
+        for base in (root, str(ROOT)):
+            if base and Path(path).is_absolute() and Path(path).is_relative_to(base):
+                return str(Path(path).relative_to(base))
         return path
 
     for i, word in enumerate(words[1:], start=1):
