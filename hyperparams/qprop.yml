@@ -97,7 +97,7 @@ Hopper-v5:
 Walker2d-v5:
   <<: *mujoco-defaults
 
-# gamma 0.9999 as TRPO's (and PPO's) entry. Measured (issue 10: 2 seeds, 100k steps): with gamma 0.99 QProp
+# gamma 0.9999 as TRPO's (and PPO's) entry. Measured (2 seeds, 100k steps): with gamma 0.99 QProp
 # stalled at 45 where TRPO reached 234 on average; with 0.9999 the same runs reached 162 and 199 (the second
 # fell back to 45 at its last evaluation).
 Swimmer-v5:
