@@ -41,6 +41,7 @@ class QPropPolicy(ActorCriticPolicy):
     :param qf_action_layer: Hidden layer of the critic whose input receives the action (0 = the input)
     :param n_critics: Number of critics. With 2 (TD3's clipped double-Q), all are trained on the minimum of their
         targets, which counters the overestimation of a single critic; the policy step uses the first (``qf``).
+
     The remaining parameters are those of ``stable_baselines3.common.policies.ActorCriticPolicy``.
     """
 

@@ -77,7 +77,7 @@ class QProp(OnPolicyAlgorithm):
     Paper: https://arxiv.org/abs/1611.02247
 
     A GAE policy gradient whose variance is reduced by the first-order Taylor expansion of a DDPG-style
-    critic Q_w as control variate (Eq. 9):
+    critic Q_w as control variate (Eq. 9)::
 
         grad J = E[grad log pi(a|s) (A_hat - eta A_bar)] + E[eta grad_a Q_w(s, a)|_{a=mu(s)} grad mu(s)]
         A_bar  = grad_a Q_w(s, a)|_{a=mu(s)} . (a - mu(s))
@@ -153,7 +153,7 @@ class QProp(OnPolicyAlgorithm):
         as the critic's action gradient, on states the current policy may no longer visit (IPG, Theorem 1, bounds
         the bias by the critic's error and the distance between the current and the replay policies).
         ``"auto"`` chooses nu every iteration: the nu that maximises the expected cosine between ``nu_horizon``
-        steps of g(nu) and the true gradient, from unbiased estimates of |g*|^2, <E g_off, g*>, |E g_off|^2 and the
+        steps of g(nu) and the true gradient, from unbiased estimates of ``|g*|^2``, ``<E g_off, g*>``, ``|E g_off|^2`` and the
         variances of both terms (time segments of the batch, groups of replay states), averaged across iterations
         (see :mod:`sb3_qprop.common.interpolation`). Still biased: it trades bias for variance, it does not remove it.
     :param off_policy_batch_size: Replay states per iteration for the off-policy term (used when nu != 0)
@@ -166,7 +166,7 @@ class QProp(OnPolicyAlgorithm):
         ``"euclidean"`` with ``"adam"``. ``"euclidean"``: in parameter space. ``"fisher"`` (``policy_update="trpo"``
         only): in the inverse Fisher's, <a, b> = a^T F^-1 b with the F of the trust-region step (batch states, and
         replay states with ``replay_trust_region``): the cosine of the natural-gradient steps F^-1 g(nu) that the
-        policy takes, which gain a surrogate improvement of <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of sqrt(2 KL). F is
+        policy takes, which gain a surrogate improvement of ``<g*, F^-1 g(nu)> / |g(nu)|_F^-1`` per unit of sqrt(2 KL). F is
         estimated on ``AUTO_NU_FISHER_STATES`` evenly spaced states of each set; the cost is one batched CG solve
         (``cg_max_steps``) of the 2 ``AUTO_NU_SEGMENTS`` segment gradients per iteration
     :param interpolate_log_std: ``True`` (the estimator of Eq. 17 as written): nu also weighs the log-std's
