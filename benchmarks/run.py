@@ -4,7 +4,8 @@ Benchmark runner: QProp vs sb3-contrib TRPO vs SB3 PPO through rl-zoo3 (``python
 Every (algo, env, seed[, variant]) of the grid runs as its own single-threaded subprocess with the same step budget
 and evaluation protocol (rl-zoo3's ``EvalCallback``: every ``--eval-freq`` env steps, ``--eval-episodes``
 deterministic episodes on a separate eval env), into its own folder ``RESULTS/runs/<name>/`` with
-``name = <algo>[-<variant>]_<env>_s<seed>``::
+``name = <algo>[-<variant>]_<env>_s<seed>`` (the algorithm is the longest known name the ``<algo>[-<variant>]`` part
+starts with, see :func:`split_method`; ``qprop-ppo`` is an algorithm, QProp with PPO's update, not a variant)::
 
     RESULTS/runs/<name>/
         stdout.log, stderr.log        output of the zoo process
@@ -42,6 +43,7 @@ import subprocess
 import sys
 import time
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -80,6 +82,11 @@ TRAIN_LOG_KEYS = (
     "train/explained_variance",
 )
 
+#: QProp's rl-zoo3 algorithms (``sb3_qprop.zoo.fallback.FALLBACKS``, which tests/test_benchmarks_smoke.py checks this
+#: against): with :func:`split_method` they keep run names unambiguous where an algorithm's name holds the '-' of
+#: ``<algo>-<variant>`` (no ``qprop`` variant may be named ``ppo`` or ``ppo-...``).
+QPROP_ALGOS = ("qprop", "qprop-ppo")
+
 #: Distributions whose versions go into every result.json.
 PACKAGES = ["torch", "stable-baselines3", "sb3-contrib", "rl-zoo3", "gymnasium", "mujoco", "sb3-qprop", "numpy"]
 
@@ -96,9 +103,14 @@ class RunSpec:
     hyperparams: list[str] = field(default_factory=list)
 
     @property
+    def method(self) -> str:
+        """The method: ``<algo>[-<variant>]``."""
+        return f"{self.algo}{'-' + self.variant if self.variant else ''}"
+
+    @property
     def name(self) -> str:
         """Folder name: ``<algo>[-<variant>]_<env>_s<seed>``."""
-        return f"{self.algo}{'-' + self.variant if self.variant else ''}_{self.env}_s{self.seed}"
+        return f"{self.method}_{self.env}_s{self.seed}"
 
 
 def log(message: str) -> None:
@@ -119,6 +131,20 @@ def parse_variant(text: str) -> tuple[str, list[str]]:
         if ":" not in item:
             raise ValueError(f"variant {text!r}: item {item!r} is not key:value")
     return name, hyperparams
+
+
+def split_method(method: str, algos: Sequence[str]) -> tuple[str, str | None]:
+    """
+    :param method: ``<algo>[-<variant>]``, a run name's part before ``_<env>``
+    :param algos: the algorithm names it may start with
+    :return: the algorithm, the longest of ``algos`` that ``method`` is or starts with followed by '-', and the
+        variant (None if ``method`` is the algorithm)
+    """
+    candidates = [algo for algo in algos if method == algo or method.startswith(f"{algo}-")]
+    if not candidates:
+        raise ValueError(f"method {method!r} starts with none of the algorithms {sorted(algos)}")
+    algo = max(candidates, key=len)
+    return algo, method[len(algo) + 1 :] or None
 
 
 def split_algo_prefix(item: str) -> tuple[str | None, str]:
@@ -188,6 +214,15 @@ def build_grid(args: argparse.Namespace) -> list[RunSpec]:
                         runs.append(RunSpec(algo, env, seed, variant, merge_hyperparams(base, hyperparams)))
                 else:
                     runs.append(RunSpec(algo, env, seed, None, base))
+    algos = sorted({*QPROP_ALGOS, *args.algos})
+    for run in runs:
+        algo, variant = split_method(run.method, algos)
+        if (algo, variant) != (run.algo, run.variant):
+            raise ValueError(
+                f"variant {run.variant!r} of {run.algo}: its runs ({run.name}) would read as algorithm {algo!r}"
+                + (f", variant {variant!r}" if variant else "")
+                + "; rename the variant"
+            )
     names = [run.name for run in runs]
     duplicates = sorted({name for name in names if names.count(name) > 1})
     if duplicates:
@@ -537,7 +572,9 @@ def main(argv: list[str] | None = None) -> int:
     :return: exit status: 0 if every run has its result.json, 1 otherwise
     """
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--algos", nargs="+", default=["qprop", "trpo", "ppo"], help="rl-zoo3 algorithms (qprop, trpo, ppo)")
+    parser.add_argument(
+        "--algos", nargs="+", default=["qprop", "trpo", "ppo"], help="rl-zoo3 algorithms (qprop, qprop-ppo, trpo, ppo)"
+    )
     parser.add_argument("--envs", nargs="+", default=["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5"], help="environment ids")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="random seeds (one run each)")
     parser.add_argument("--steps", type=int, default=300_000, help="env steps per run (rl-zoo3 -n), the same for all")

@@ -1,5 +1,6 @@
 """Smoke test of the benchmark scripts: benchmarks/run.py on a tiny grid, resume behaviour, benchmarks/analyze.py."""
 
+import argparse
 import csv
 import importlib.util
 import json
@@ -7,6 +8,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -210,6 +212,42 @@ def test_shards_partition_the_grid() -> None:
     for bad in ("0/4", "5/4", "2", "a/b", "1/0"):
         with pytest.raises(ValueError, match="--shard"):
             run.parse_shard(bad)
+
+
+def grid_args(**kwargs: Any) -> argparse.Namespace:
+    """:return: run.py's parsed command line for a grid on Hopper-v5, seed 0, with ``kwargs`` replacing defaults"""
+    defaults = dict(envs=["Hopper-v5"], seeds=[0], hyperparams=[], ablation=False, variants=[], variant_algos=["qprop"])
+    return argparse.Namespace(**{**defaults, "shard": None, **kwargs})
+
+
+def test_qprop_ppo_run_names(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--algos qprop-ppo``: an algorithm of its own, whose run names no variant of ``qprop`` can take."""
+    from sb3_qprop.zoo.fallback import FALLBACKS
+
+    run = load_run()
+    assert set(run.QPROP_ALGOS) == set(FALLBACKS)
+    args = grid_args(algos=["qprop", "qprop-ppo", "ppo"], variants=["none=eta_mode:'none'"])
+    args.variant_algos = ["qprop", "qprop-ppo"]
+    args.hyperparams = ["qprop-ppo/n_steps:128", "qprop/n_steps:256"]
+    grid = run.build_grid(args)
+    assert [spec.name for spec in grid] == ["qprop-none_Hopper-v5_s0", "qprop-ppo-none_Hopper-v5_s0", "ppo_Hopper-v5_s0"]
+    assert [spec.hyperparams for spec in grid] == [["n_steps:256", "eta_mode:'none'"], ["n_steps:128", "eta_mode:'none'"], []]
+    algos = [*run.QPROP_ALGOS, "ppo"]
+    assert [run.split_method(spec.method, algos) for spec in grid] == [("qprop", "none"), ("qprop-ppo", "none"), ("ppo", None)]
+    assert run.split_method("qprop-ppo", algos) == ("qprop-ppo", None)
+    assert run.split_method("qprop-original-scaling", algos) == ("qprop", "original-scaling")
+    with pytest.raises(ValueError, match="starts with none"):
+        run.split_method("sac-x", algos)
+    # A qprop variant named ppo (or ppo-...) would name its runs as qprop-ppo's: refused, with or without qprop-ppo
+    for algos_asked in (["qprop"], ["qprop", "qprop-ppo"]):
+        for variant in ("ppo", "ppo-none"):
+            with pytest.raises(ValueError, match="would read as algorithm 'qprop-ppo'"):
+                run.build_grid(grid_args(algos=algos_asked, variants=[f"{variant}=eta_mode:'none'"]))
+    run.build_grid(grid_args(algos=["qprop"], variants=["ppox=eta_mode:'none'", "none-ppo=eta_mode:'none'"]))  # no clash
+    # The zoo command and the rl-zoo3 log folder are the algorithm's, so collect_result finds the run's outputs.
+    assert run.main(["--algos", "qprop-ppo", "--envs", "Hopper-v5", "--seeds", "0", "--dry-run"]) == 0
+    (line,) = capsys.readouterr().out.splitlines()
+    assert line.startswith("qprop-ppo_Hopper-v5_s0: ") and " --algo qprop-ppo --env Hopper-v5 " in line
 
 
 def test_record_counts_as_done(tmp_path: Path) -> None:

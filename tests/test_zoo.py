@@ -20,18 +20,26 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_qprop import QProp
-from sb3_qprop.zoo import (
-    FALLBACK_CONF,
-    add_default_conf_file,
-    default_conf_file,
-    hyperparams_dir,
-    register,
-    trpo_conf_file,
-    zoo_hyperparams_dir,
-)
+from sb3_qprop.zoo import add_default_conf_file, default_conf_file, hyperparams_dir, register, zoo_hyperparams_dir
 from sb3_qprop.zoo import fallback as fallback_module
-from sb3_qprop.zoo.fallback import QPROP_KEY_OF_TRPO_KEY, TRPO_ONLY_KEYS, QPropHyperparams, fallback, trpo_overlay
-from sb3_qprop.zoo.hyperparams_opt import N_STEPS_CHOICES_ENV, convert_qprop_params, sample_qprop_params
+from sb3_qprop.zoo.fallback import (
+    FALLBACKS,
+    PPO_ONLY_KEYS,
+    QPROP_KEY_OF_PPO_KEY,
+    QPROP_KEY_OF_TRPO_KEY,
+    TRPO_ONLY_KEYS,
+    QPropHyperparams,
+    base_conf_file,
+    fallback,
+)
+from sb3_qprop.zoo.hyperparams_opt import (
+    CONTROL_VARIATE_PARAMS,
+    N_STEPS_CHOICES_ENV,
+    convert_qprop_params,
+    convert_qprop_ppo_params,
+    sample_qprop_params,
+    sample_qprop_ppo_params,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 ENVS = [
@@ -55,6 +63,11 @@ ZOO_DEFAULTS = {"normalize": False, "n_envs": 1}
 QPROP_TRPO_EXCEPTIONS: dict[tuple[str, str], str] = {}
 # Environments that neither qprop.yml nor trpo.yml of this package has, and rl-zoo3's trpo.yml has (Box actions).
 FALLBACK_ENVS = ["MountainCarContinuous-v0", "BipedalWalker-v3"]
+# The module rl-zoo3 reads as the hyperparameter file of each of QProp's algorithms where the fallback applies.
+FALLBACK_CONF = FALLBACKS["qprop"].conf
+PPO_FALLBACK_CONF = FALLBACKS["qprop-ppo"].conf
+# Each of QProp's algorithms with its base algorithm's class and the keys of that class that QProp lacks.
+BASES = {"qprop": (TRPO, QPROP_KEY_OF_TRPO_KEY, TRPO_ONLY_KEYS), "qprop-ppo": (PPO, QPROP_KEY_OF_PPO_KEY, PPO_ONLY_KEYS)}
 
 # Tiny runs: 1024 steps of Pendulum-v1 in batches of 256 (one env), evaluated twice.
 ENV = "Pendulum-v1"
@@ -100,9 +113,11 @@ def runs(tmp_path_factory) -> dict[str, tuple[Path, str]]:
 
 def test_register():
     register()
-    assert ALGOS["qprop"] is QProp
+    assert ALGOS["qprop"] is QProp and ALGOS["qprop-ppo"] is QProp
     assert HYPERPARAMS_SAMPLER["qprop"] is sample_qprop_params
     assert HYPERPARAMS_CONVERTER["qprop"]({"n_steps": 1000}) == {"n_steps": 1000}
+    assert HYPERPARAMS_SAMPLER["qprop-ppo"] is sample_qprop_ppo_params
+    assert HYPERPARAMS_CONVERTER["qprop-ppo"] is convert_qprop_ppo_params
 
 
 def load_hyperparams(algo: str) -> dict:
@@ -144,8 +159,8 @@ def test_qprop_hyperparams_take_trpos_settings():
     entries, trpo_entries = load_hyperparams("qprop"), load_hyperparams("trpo")
     defaults = {name: p.default for name, p in inspect.signature(QProp.__init__).parameters.items()} | ZOO_DEFAULTS
     for env_id in trpo_entries:
-        resolved = fallback(env_id)
-        assert resolved is not None and resolved.trpo_file == hyperparams_dir() / "trpo.yml"
+        resolved = fallback("qprop", env_id)
+        assert resolved is not None and resolved.base_file == hyperparams_dir() / "trpo.yml"
         assert set(resolved.left_out) <= set(TRPO_ONLY_KEYS), f"{env_id}: map the new TRPO keys"
         from_trpo = {key: value for key, value in resolved.hyperparams.items() if resolved.sources[key] != "default"}
         for key, trpo_value in (ZOO_DEFAULTS | from_trpo).items():
@@ -156,22 +171,35 @@ def test_qprop_hyperparams_take_trpos_settings():
                 assert qprop_value == trpo_value, f"{env_id}, {key}: qprop.yml {qprop_value!r}, trpo.yml {trpo_value!r}"
 
 
-def test_shared_keys():
-    """The keys QProp shares with TRPO: every TRPO argument is shared (under QProp's name) or TRPO's own."""
+@pytest.mark.parametrize("algo", list(BASES))
+def test_shared_keys(algo):
+    """The keys QProp shares with its base algorithm: every argument of it is shared (under QProp's name) or its own."""
+    base_class, qprop_key_of, base_only = BASES[algo]
+    rule = FALLBACKS[algo]
+    assert (rule.base, rule.qprop_key_of_base_key, rule.base_only_keys) == (
+        base_class.__name__.lower(),
+        qprop_key_of,
+        base_only,
+    )
     qprop_args = set(inspect.signature(QProp.__init__).parameters) - {"self", "env", "_init_setup_model"}
-    trpo_args = set(inspect.signature(TRPO.__init__).parameters) - {"self", "env", "_init_setup_model"}
+    base_args = set(inspect.signature(base_class.__init__).parameters) - {"self", "env", "_init_setup_model"}
     zoo_keys = set(fallback_module.ZOO_KEYS)
-    assert set(QPROP_KEY_OF_TRPO_KEY) | set(TRPO_ONLY_KEYS) == trpo_args | zoo_keys
-    assert set(QPROP_KEY_OF_TRPO_KEY.values()) <= qprop_args | zoo_keys
-    assert not set(TRPO_ONLY_KEYS) & qprop_args
-    assert QPROP_KEY_OF_TRPO_KEY["n_critic_updates"] == "n_value_updates"
-    assert "n_critic_updates" not in qprop_args and "n_value_updates" not in trpo_args
-    # Every key of every TRPO entry, of this package's file and rl-zoo3's, is known.
-    for path in (hyperparams_dir() / "trpo.yml", zoo_hyperparams_dir() / "trpo.yml"):
+    assert set(qprop_key_of) | set(base_only) == base_args | zoo_keys
+    assert set(qprop_key_of.values()) <= qprop_args | zoo_keys
+    assert not set(base_only) & qprop_args
+    # Every key of every entry of the base algorithm, of this package's file and rl-zoo3's, is known.
+    for path in (hyperparams_dir() / f"{rule.base}.yml", zoo_hyperparams_dir() / f"{rule.base}.yml"):
         for env_id, entry in yaml.safe_load(path.read_text()).items():
-            assert set(entry) <= set(QPROP_KEY_OF_TRPO_KEY) | set(TRPO_ONLY_KEYS), f"{path}, {env_id}"
-    shared, left_out = trpo_overlay({"n_critic_updates": 15, "use_sde": True, "gamma": 0.9, "normalize": True})
-    assert shared == {"n_value_updates": 15, "gamma": 0.9, "normalize": True} and left_out == {"use_sde": True}
+            assert set(entry) <= set(qprop_key_of) | set(base_only), f"{path}, {env_id}"
+    if algo == "qprop":
+        assert QPROP_KEY_OF_TRPO_KEY["n_critic_updates"] == "n_value_updates"
+        assert "n_critic_updates" not in qprop_args and "n_value_updates" not in base_args
+        shared, left_out = rule.overlay({"n_critic_updates": 15, "use_sde": True, "gamma": 0.9, "normalize": True})
+        assert shared == {"n_value_updates": 15, "gamma": 0.9, "normalize": True} and left_out == {"use_sde": True}
+    else:  # PPO's keys keep their names; what QProp lacks is left out, and so is a key that neither class has
+        assert all(key == value for key, value in qprop_key_of.items())
+        shared, left_out = rule.overlay({"clip_range_vf": 0.2, "n_epochs": 5, "normalize": True, "unknown": 1})
+        assert shared == {"n_epochs": 5, "normalize": True} and left_out == {"clip_range_vf": 0.2, "unknown": 1}
 
 
 @pytest.mark.parametrize("env_id", FALLBACK_ENVS)
@@ -180,9 +208,9 @@ def test_fallback_takes_trpos_settings(env_id):
     own, default = load_hyperparams("qprop"), load_hyperparams("qprop")["default"]
     assert env_id not in own and env_id not in load_hyperparams("trpo")
     trpo_file = zoo_hyperparams_dir() / "trpo.yml"
-    assert trpo_conf_file(env_id) == trpo_file and default_conf_file("qprop", env_id) == FALLBACK_CONF
+    assert base_conf_file("trpo", env_id) == trpo_file and default_conf_file("qprop", env_id) == FALLBACK_CONF
     trpo_entry = yaml.safe_load(trpo_file.read_text())[env_id]
-    resolved = QPropHyperparams(verbose=False)[env_id]
+    resolved = QPropHyperparams("qprop", verbose=False)[env_id]
     assert (resolved["normalize"], resolved["n_envs"], resolved["n_timesteps"]) == (True, 2, trpo_entry["n_timesteps"])
     assert not set(TRPO_ONLY_KEYS) & set(resolved)
     if env_id == "BipedalWalker-v3":  # rl-zoo3's MuJoCo defaults
@@ -200,7 +228,7 @@ def test_fallback_takes_trpos_settings(env_id):
 
 
 def test_fallback_prints_sources(capsys):
-    hyperparams = QPropHyperparams()
+    hyperparams = QPropHyperparams("qprop")
     assert "MountainCarContinuous-v0" in hyperparams and capsys.readouterr().out == ""  # no lookup, no print
     entry = hyperparams["MountainCarContinuous-v0"]
     lines = capsys.readouterr().out.splitlines()
@@ -220,34 +248,138 @@ def test_fallback_prints_sources(capsys):
 def test_fallback_leaves_own_entries_alone():
     """Envs with an entry in qprop.yml get it unchanged (from qprop.yml); envs without a TRPO entry get the default."""
     own = load_hyperparams("qprop")
-    hyperparams = QPropHyperparams(verbose=False)
+    hyperparams = QPropHyperparams("qprop", verbose=False)
     for env_id, entry in own.items():
         assert hyperparams[env_id] == entry
         if env_id != "default":
             assert default_conf_file("qprop", env_id) == hyperparams_dir() / "qprop.yml"
     # This package's trpo.yml comes before rl-zoo3's (Pendulum-v1 is in both)
-    assert trpo_conf_file("Pendulum-v1") == hyperparams_dir() / "trpo.yml"
-    assert fallback("Hopper-v4").trpo_file == zoo_hyperparams_dir() / "trpo.yml"  # type: ignore[union-attr]
+    assert base_conf_file("trpo", "Pendulum-v1") == hyperparams_dir() / "trpo.yml"
+    assert fallback("qprop", "Hopper-v4").base_file == zoo_hyperparams_dir() / "trpo.yml"  # type: ignore[union-attr]
     # No TRPO entry anywhere (rl-zoo3's trpo.yml only has its untuned default): qprop.yml and its default entry
-    assert fallback("HumanoidStandup-v5") is None and fallback("default") is None
+    assert fallback("qprop", "HumanoidStandup-v5") is None and fallback("qprop", "default") is None
     assert "HumanoidStandup-v5" not in hyperparams
     assert default_conf_file("qprop", "HumanoidStandup-v5") == hyperparams_dir() / "qprop.yml"
     with pytest.raises(KeyError):
         hyperparams["HumanoidStandup-v5"]
 
 
-def test_fallback_entries_construct_qprop():
-    """Every entry the fallback gives (every env of both TRPO files without one in qprop.yml) is valid for QProp."""
-    own, hyperparams = load_hyperparams("qprop"), QPropHyperparams(verbose=False)
+def zoo_kwargs(entry: dict) -> dict:
+    """:return: the QProp keyword arguments of a resolved entry, as rl-zoo3 makes them (schedules, policy_kwargs)"""
+    from rl_zoo3 import exp_manager
+
+    kwargs = exp_manager.ExperimentManager._preprocess_schedules({k: v for k, v in entry.items() if k not in ZOO_KEYS})
+    if isinstance(kwargs.get("policy_kwargs"), str):  # rl-zoo3 evaluates it in its module's namespace
+        kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], dict(vars(exp_manager)))
+    return kwargs
+
+
+@pytest.mark.parametrize("algo", list(FALLBACKS))
+def test_fallback_entries_construct_qprop(algo):
+    """Every entry the fallback gives (every env of both base files without one in QProp's file) is valid for QProp."""
+    own, hyperparams = load_hyperparams(algo), QPropHyperparams(algo, verbose=False)
     fallback_ids = [env_id for env_id in hyperparams if env_id not in own]
-    assert set(FALLBACK_ENVS) <= set(fallback_ids) and "Hopper-v4" in fallback_ids
-    arguments = [{key: value for key, value in hyperparams[env_id].items() if key not in ZOO_KEYS} for env_id in fallback_ids]
+    expected = [*FALLBACK_ENVS, "Hopper-v4"] + (["Hopper-v5", "HalfCheetah-v5", "Pendulum-v1"] if algo == "qprop-ppo" else [])
+    assert set(expected) <= set(fallback_ids)
+    assert not {"default", "atari", "CarRacing-v3"} & set(fallback_ids)  # no env's, or a CnnPolicy (QProp has none)
     env = make_vec_env("Pendulum-v1")
-    for kwargs in {repr(sorted(kwargs.items())): kwargs for kwargs in arguments}.values():  # each distinct one once
-        if isinstance(kwargs.get("policy_kwargs"), str):  # rl-zoo3 evaluates it
-            kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"nn": th.nn})
-        QProp(env=env, **kwargs)
+    entries = {repr(sorted(hyperparams[env_id].items())): hyperparams[env_id] for env_id in fallback_ids}
+    for entry in entries.values():  # each distinct one once
+        model = QProp(env=env, **zoo_kwargs(entry))
+        assert model.policy_update == ("ppo" if algo == "qprop-ppo" else "trpo")
     env.close()
+
+
+# qprop-ppo: QProp's critic settings, as qprop.yml's default has them (the paper's), and the keys of PPO's tuned
+# entries that the resolved entries must hold.
+CRITIC_KEYS = ("eta_mode", "qf_learning_rate", "qf_batch_size", "qf_updates_ratio", "buffer_size", "learning_starts", "tau")
+PPO_TUNED_KEYS = ("n_steps", "batch_size", "learning_rate", "n_epochs", "clip_range", "gae_lambda", "gamma")
+PPO_TUNED_KEYS += ("policy_kwargs", "normalize", "n_envs")
+
+
+def test_qprop_ppo_default_is_ppos():
+    """
+    qprop-ppo.yml: only a default entry, with PPO's class defaults (SB3's signature) for every argument QProp shares,
+    PPO's networks, and QProp's critic settings as qprop.yml's default has them.
+    """
+    entries = load_hyperparams("qprop-ppo")
+    assert list(entries) == ["default"]  # every env's entry is the fallback's
+    default = entries["default"]
+    ppo_defaults = {name: parameter.default for name, parameter in inspect.signature(PPO.__init__).parameters.items()}
+    ppo_args = set(fallback_module.PPO_ARGS_SHARED) - set(fallback_module.SB3_ARGS_SHARED)
+    assert ppo_args == {"learning_rate", "n_steps", "batch_size", "n_epochs", "gamma", "gae_lambda", "clip_range"} | {
+        "normalize_advantage", "ent_coef", "vf_coef", "max_grad_norm", "target_kl"
+    }  # fmt: skip
+    assert {key: default[key] for key in ppo_args} == {key: ppo_defaults[key] for key in ppo_args}
+    assert default["target_kl"] is None and default["policy_update"] == "ppo" and default["policy"] == "MlpPolicy"
+    qprop_default = load_hyperparams("qprop")["default"]
+    assert {key: default[key] for key in CRITIC_KEYS} == {key: qprop_default[key] for key in CRITIC_KEYS}
+    assert set(default) == ppo_args | set(CRITIC_KEYS) | {"policy", "n_timesteps", "policy_update", "policy_kwargs"}
+    # PPO's networks (QProp's own default actor is the paper's 100-50-25): the same actor and V_phi as PPO's MlpPolicy
+    env = make_vec_env(ENV)
+    ppo, qprop = PPO("MlpPolicy", env).policy, QProp(env=env, **zoo_kwargs(default)).policy
+    assert QProp("MlpPolicy", env).policy.net_arch != ppo.net_arch  # without the default's policy_kwargs
+    for attribute in ("net_arch", "activation_fn", "ortho_init", "log_std_init"):
+        assert getattr(qprop, attribute) == getattr(ppo, attribute), attribute
+    for module in ("mlp_extractor", "action_net", "value_net"):
+        shapes = [[p.shape for p in getattr(policy, module).parameters()] for policy in (qprop, ppo)]
+        assert shapes[0] == shapes[1], module
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "HalfCheetah-v5"])
+def test_qprop_ppo_takes_ppos_settings(env_id):
+    """qprop-ppo on an env of this package's ppo.yml: every key of PPO's entry (all shared), over the default."""
+    ppo_entry = load_hyperparams("ppo")[env_id]
+    assert default_conf_file("ppo", env_id) == hyperparams_dir() / "ppo.yml"
+    assert default_conf_file("qprop-ppo", env_id) == PPO_FALLBACK_CONF
+    resolved = QPropHyperparams("qprop-ppo", verbose=False)[env_id]
+    assert {key: resolved[key] for key in PPO_TUNED_KEYS} == {key: ppo_entry[key] for key in PPO_TUNED_KEYS}
+    assert {key: resolved[key] for key in ppo_entry} == ppo_entry
+    assert (
+        resolved["normalize"] is True
+        and resolved["n_envs"] == 1
+        and "net_arch=dict(pi=[256, 256]" in resolved["policy_kwargs"]
+    )
+    default = load_hyperparams("qprop-ppo")["default"]
+    assert {key: resolved[key] for key in default if key not in ppo_entry} == {
+        k: v for k, v in default.items() if k not in ppo_entry
+    }
+    assert resolved["policy_update"] == "ppo" and resolved["target_kl"] is None
+
+
+def test_qprop_ppo_leaves_gsde_out(capsys):
+    """Pendulum-v1's PPO entry uses gSDE, which QProp lacks: left out, in one printed line; the rest is PPO's."""
+    ppo_entry = load_hyperparams("ppo")["Pendulum-v1"]
+    assert ppo_entry["use_sde"] is True and ppo_entry["sde_sample_freq"] == 4
+    hyperparams = QPropHyperparams("qprop-ppo")
+    assert "Pendulum-v1" in hyperparams and capsys.readouterr().out == ""
+    resolved = hyperparams["Pendulum-v1"]
+    lines = capsys.readouterr().out.splitlines()
+    assert not set(PPO_ONLY_KEYS) & set(resolved)
+    assert [line for line in lines if line.startswith("Left out")] == [
+        "Left out, PPO's keys that QProp lacks: sde_sample_freq: 4, use_sde: True"
+    ]
+    assert lines[0].startswith("QProp has no entry for Pendulum-v1") and "PPO's entry for Pendulum-v1" in lines[0]
+    shared = {key: value for key, value in ppo_entry.items() if key not in PPO_ONLY_KEYS}
+    assert {key: resolved[key] for key in shared} == shared
+    by_key = {line.split(":")[0].strip(): line for line in lines[1:-1]}
+    assert set(by_key) == set(resolved)
+    assert by_key["n_envs"].endswith("<- ppo.yml, Pendulum-v1") and by_key["batch_size"].endswith("<- qprop-ppo.yml, default")
+
+
+def test_qprop_ppo_merges_policy_kwargs(capsys):
+    """A PPO entry whose policy_kwargs leave the network out: PPO's default network, not QProp's."""
+    ppo_entry = yaml.safe_load((zoo_hyperparams_dir() / "ppo.yml").read_text())["MountainCarContinuous-v0"]
+    assert ppo_entry["policy_kwargs"] == "dict(log_std_init=-3.29, ortho_init=False)" and ppo_entry["use_sde"]
+    resolved = QPropHyperparams("qprop-ppo")["MountainCarContinuous-v0"]
+    assert "policy_kwargs" in capsys.readouterr().out.split("over qprop-ppo.yml, default")[0].splitlines()[-1]
+    policy_kwargs = zoo_kwargs(resolved)["policy_kwargs"]
+    expected = dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=th.nn.Tanh, log_std_init=-3.29, ortho_init=False)
+    assert policy_kwargs == expected
+    assert (resolved["n_steps"], resolved["batch_size"], resolved["clip_range"]) == (8, 256, 0.1)  # rl-zoo3's PPO entry
+    # An entry that sets every key of the default's policy_kwargs keeps its own, unchanged (and nothing says "over").
+    assert fallback("qprop-ppo", "Hopper-v5").merged == ()  # type: ignore[union-attr]
 
 
 def test_train_fallback(tmp_path):
@@ -262,6 +394,26 @@ def test_train_fallback(tmp_path):
     assert run_args["conf_file"] == FALLBACK_CONF
     assert (config["normalize"], config["n_envs"], config["n_timesteps"], config["n_steps"]) == (True, 2, 50000, 128)
     assert "use_sde" not in config and (run / "vecnormalize.pkl").is_file()
+
+
+def test_train_qprop_ppo(tmp_path):
+    """``train --algo qprop-ppo`` on Pendulum-v1: PPO's entry (gSDE left out), PPO's update, -params on top; saved."""
+    args = ["--env", ENV, "-n", "600", "--eval-freq", "-1", "--num-threads", "1", "--seed", "0", "-f", tmp_path]
+    hyperparams = ["n_steps:128", "n_envs:2", "learning_starts:128"]
+    output = zoo("train", "--algo", "qprop-ppo", *args, "--hyperparams", *hyperparams, cwd=tmp_path)
+    assert f"Loading hyperparameters from: {PPO_FALLBACK_CONF}" in output
+    assert "Left out, PPO's keys that QProp lacks: sde_sample_freq: 4, use_sde: True" in output
+    assert "clip_fraction" in output  # PPO's update logs
+    run = tmp_path / "qprop-ppo" / f"{ENV}_1"
+    config, run_args = read_yaml(run / ENV / "config.yml"), read_yaml(run / ENV / "args.yml")
+    assert run_args["algo"] == "qprop-ppo" and run_args["conf_file"] == PPO_FALLBACK_CONF
+    assert config["policy_update"] == "ppo" and (config["n_steps"], config["n_envs"]) == (128, 2)
+    ppo_entry = load_hyperparams("ppo")[ENV]
+    assert (config["gamma"], config["learning_rate"], config["n_epochs"]) == (0.9, ppo_entry["learning_rate"], 10)
+    assert not set(PPO_ONLY_KEYS) & set(config)
+    model = QProp.load(run / f"{ENV}.zip")
+    assert model.policy_update == "ppo" and model.num_timesteps == 768  # 3 iterations of 2 x 128 steps
+    assert model.policy.net_arch == dict(pi=[64, 64], vf=[64, 64])
 
 
 def test_qprop_constructs_from_every_entry():
@@ -300,6 +452,13 @@ def test_default_conf_file():
     assert default_conf_file("qprop", "HumanoidStandup-v5") == folder / "qprop.yml"
     assert default_conf_file("qprop", "MountainCarContinuous-v0") == FALLBACK_CONF  # rl-zoo3's trpo.yml has one
     assert default_conf_file("ppo", "Hopper-v5") == folder / "ppo.yml"
+    # qprop-ppo: the fallback where PPO has an entry (this package's ppo.yml or rl-zoo3's), qprop-ppo.yml's default
+    # where it has none or one QProp cannot take (rl-zoo3's CnnPolicy entries, its Atari entry)
+    for env_id in ("Hopper-v5", "Pendulum-v1", "Hopper-v4", "MountainCarContinuous-v0", "CartPole-v1"):
+        assert default_conf_file("qprop-ppo", env_id) == PPO_FALLBACK_CONF, env_id
+    for env_id in ("HumanoidStandup-v5", "CarRacing-v3", "PongNoFrameskip-v4", "default", "atari"):
+        assert default_conf_file("qprop-ppo", env_id) == folder / "qprop-ppo.yml", env_id
+    assert add_default_conf_file(["--algo", "qprop-ppo", "--env", "Hopper-v5"])[-1] == PPO_FALLBACK_CONF
     assert default_conf_file("trpo", "Pendulum-v1") == folder / "trpo.yml"
     assert default_conf_file("ppo", "CartPole-v1") is None  # rl-zoo3's own ppo.yml
     assert default_conf_file("sac", "Hopper-v5") is None
@@ -347,6 +506,38 @@ def test_sampler_covers_the_paper_sweep(monkeypatch):
     monkeypatch.setenv(N_STEPS_CHOICES_ENV, "1,x")
     with pytest.raises(ValueError, match=N_STEPS_CHOICES_ENV):
         sample_qprop_params(optuna.trial.FixedTrial(study.trials[0].params), 1, 1, {})
+
+
+def test_qprop_ppo_sampler_is_ppos_and_the_control_variates():
+    """qprop-ppo's sampler: rl-zoo3's PPO sweep, exactly, and the control variate and critic of qprop's sampler."""
+    register()
+
+    def distributions(sampler, n_trials: int) -> tuple[optuna.Study, dict]:
+        study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+        study.optimize(lambda trial: float(len(sampler(trial, 1, 1, {}))), n_trials=n_trials)
+        return study, {name: dist for trial in study.trials for name, dist in trial.distributions.items()}
+
+    study, ours = distributions(sample_qprop_ppo_params, 12)
+    _, ppo = distributions(HYPERPARAMS_SAMPLER["ppo"], 4)
+    _, qprop = distributions(sample_qprop_params, 12)
+    assert {name: ours[name] for name in ppo} == ppo  # the same names and distributions
+    assert set(ours) - set(ppo) == set(CONTROL_VARIATE_PARAMS) and "nu" not in ours
+    assert {name: ours[name] for name in CONTROL_VARIATE_PARAMS} == {name: qprop[name] for name in CONTROL_VARIATE_PARAMS}
+    critics = set()
+    for trial in study.trials:
+        params = sample_qprop_ppo_params(optuna.trial.FixedTrial(trial.params), 1, 1, {})
+        assert params == convert_qprop_ppo_params(trial.params)  # --trial-id
+        ppo_params = HYPERPARAMS_CONVERTER["ppo"]({k: v for k, v in trial.params.items() if k not in CONTROL_VARIATE_PARAMS})
+        assert {key: params[key] for key in ppo_params if key != "policy_kwargs"} == {
+            key: value for key, value in ppo_params.items() if key != "policy_kwargs"
+        }
+        assert ppo_params["policy_kwargs"].items() <= params["policy_kwargs"].items()  # PPO's network, and a critic's
+        assert params["eta_mode"] == trial.params["eta_mode"]
+        critics.add(trial.params["critic"])
+        if trial.params["critic"] == "td3":
+            assert params["policy_kwargs"]["n_critics"] == 2 and params["qf_learning_rate"] == 3e-4
+        QProp("MlpPolicy", ENV, policy_update="ppo", **params)
+    assert critics == {"paper", "td3"}
 
 
 @pytest.mark.parametrize("algo", list(CLASSES))
@@ -472,10 +663,12 @@ def test_installed_package_holds_hyperparams(tmp_path):
     for yml in (ROOT / "hyperparams").glob("*.yml"):
         assert (target / "sb3_qprop" / "hyperparams" / yml.name).is_file()
     check = "import sb3_qprop, sb3_qprop.zoo as z; print(sb3_qprop.__file__); print(z.default_conf_file('qprop', 'Hopper-v5'))"
-    check += "; import sb3_qprop.zoo.fallback as f; print(f.fallback('BipedalWalker-v3').qprop_file)"
+    check += "; import sb3_qprop.zoo.fallback as f; print(f.fallback('qprop', 'BipedalWalker-v3').qprop_file)"
+    check += "; print(z.default_conf_file('qprop-ppo', 'HumanoidStandup-v5'))"
     env = {**SUBPROCESS_ENV, "PYTHONPATH": str(target)}
     result = subprocess.run([sys.executable, "-c", check], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-4000:]
-    module_file, conf_file, fallback_default = result.stdout.split()
+    module_file, conf_file, fallback_default, ppo_conf_file = result.stdout.split()
     assert Path(module_file).is_relative_to(target)
     assert Path(conf_file) == Path(fallback_default) == target / "sb3_qprop" / "hyperparams" / "qprop.yml"
+    assert Path(ppo_conf_file) == target / "sb3_qprop" / "hyperparams" / "qprop-ppo.yml"

@@ -1,11 +1,13 @@
 """
-rl-zoo3 integration: QProp as the rl-zoo3 algorithm ``qprop``, with its hyperparameter files and optuna sampler.
+rl-zoo3 integration: QProp as the rl-zoo3 algorithms ``qprop`` (the paper's trust-region update, compared with TRPO)
+and ``qprop-ppo`` (``policy_update="ppo"``, compared with PPO), with their hyperparameter files and optuna samplers.
 
 ``python -m sb3_qprop.zoo SCRIPT [ARGS]`` runs rl-zoo3's own script (``train``, ``enjoy``, ``all_plots``,
 ``plot_from_file`` or ``plot_train``) with all its flags, after :func:`register`. Without ``-conf``/``--conf-file``,
 ``train`` reads this package's YAML for the algorithm when it ships one for the environment (``qprop.yml``,
-and ``ppo.yml`` / ``trpo.yml`` with the MuJoCo v5 ids), see :func:`default_conf_file`. QProp on an environment
-that ``qprop.yml`` lacks but TRPO has an entry for starts from TRPO's settings (:mod:`sb3_qprop.zoo.fallback`).
+``qprop-ppo.yml``, and ``ppo.yml`` / ``trpo.yml`` with the MuJoCo v5 ids), see :func:`default_conf_file`. QProp on an
+environment that its file lacks but its base algorithm (TRPO for ``qprop``, PPO for ``qprop-ppo``) has an entry for
+starts from the base algorithm's settings (:mod:`sb3_qprop.zoo.fallback`).
 
 To use QProp from another script built on rl-zoo3, call :func:`register` before it.
 """
@@ -13,17 +15,22 @@ To use QProp from another script built on rl-zoo3, call :func:`register` before 
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import rl_zoo3
-import yaml
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 from rl_zoo3.utils import ALGOS
 
 from sb3_qprop.qprop import QProp
-from sb3_qprop.zoo.hyperparams_opt import convert_qprop_params, sample_qprop_params
+from sb3_qprop.zoo.fallback import FALLBACKS, base_entry
+from sb3_qprop.zoo.files import hyperparams_dir, load_entries, zoo_hyperparams_dir
+from sb3_qprop.zoo.hyperparams_opt import (
+    convert_qprop_params,
+    convert_qprop_ppo_params,
+    sample_qprop_params,
+    sample_qprop_ppo_params,
+)
 
 #: rl-zoo3 scripts runnable through ``python -m sb3_qprop.zoo`` (the same as the ``rl_zoo3`` command), as module:function
 SCRIPTS = {
@@ -33,75 +40,30 @@ SCRIPTS = {
     "plot_from_file": "rl_zoo3.plots.plot_from_file:plot_from_file",
     "plot_train": "rl_zoo3.plots.plot_train:plot_train",
 }
+#: QProp's rl-zoo3 algorithm -> its optuna sampler and the converter of a trial's parameters (for ``--trial-id``)
+OPTUNA_FUNCTIONS: dict[str, tuple[Callable[..., dict[str, Any]], Callable[[dict[str, Any]], dict[str, Any]]]] = {
+    "qprop": (sample_qprop_params, convert_qprop_params),
+    "qprop-ppo": (sample_qprop_ppo_params, convert_qprop_ppo_params),
+}
 
 
 def register() -> None:
-    """Register QProp in rl-zoo3 as ``qprop``: the algorithm class (``ALGOS``) and the optuna sampler and converter."""
-    ALGOS["qprop"] = QProp
-    HYPERPARAMS_SAMPLER["qprop"] = sample_qprop_params
-    HYPERPARAMS_CONVERTER["qprop"] = convert_qprop_params
-
-
-def hyperparams_dir() -> Path:
     """
-    :return: the folder of this package's hyperparameter YAMLs: the package data ``sb3_qprop.hyperparams`` when
-        installed, the top-level ``hyperparams/`` folder of a source checkout otherwise
+    Register QProp in rl-zoo3 as ``qprop`` and ``qprop-ppo`` (:data:`~sb3_qprop.zoo.fallback.FALLBACKS`): the algorithm
+    class (``ALGOS``) and the optuna sampler and converter of each.
     """
-    try:
-        from importlib.resources import files
-
-        folder = Path(str(files("sb3_qprop.hyperparams")))
-    except ModuleNotFoundError:  # a source tree on the path, not installed with the current package-dir mapping
-        folder = Path(__file__).resolve().parents[2] / "hyperparams"
-    return folder
-
-
-def zoo_hyperparams_dir() -> Path:
-    """:return: the folder of rl-zoo3's own hyperparameter YAMLs"""
-    return Path(rl_zoo3.__file__).parent / "hyperparams"
-
-
-def load_entries(path: Path) -> dict[str, dict[str, Any]]:
-    """
-    :param path: a hyperparameter YAML
-    :return: its entries (YAML merge keys resolved), or none if the file does not exist
-    """
-    if not path.is_file():
-        return {}
-    with path.open() as file:
-        return yaml.safe_load(file) or {}
-
-
-def trpo_conf_file(env_id: str) -> Path:
-    """
-    :param env_id: environment id
-    :return: the TRPO file that ``train --algo trpo --env env_id`` reads: this package's ``trpo.yml`` if it has an
-        entry for ``env_id``, rl-zoo3's own ``trpo.yml`` otherwise
-    """
-    return default_conf_file("trpo", env_id) or zoo_hyperparams_dir() / "trpo.yml"
-
-
-def trpo_entry(env_id: str) -> tuple[Path, dict[str, Any]] | None:
-    """
-    :param env_id: environment id
-    :return: TRPO's entry for ``env_id`` with its file (see :func:`trpo_conf_file`), or None where that file has none
-        (rl-zoo3's ``default`` entry, untuned, is no entry for an environment)
-    """
-    path = trpo_conf_file(env_id)
-    entries = load_entries(path)
-    return (path, entries[env_id]) if env_id in entries and env_id != "default" else None
-
-
-#: The rl-zoo3 hyperparameter "file" (a Python module) of QProp on environments that ``qprop.yml`` lacks.
-FALLBACK_CONF = "sb3_qprop.zoo.fallback"
+    for algo in FALLBACKS:
+        ALGOS[algo] = QProp
+        HYPERPARAMS_SAMPLER[algo], HYPERPARAMS_CONVERTER[algo] = OPTUNA_FUNCTIONS[algo]
 
 
 def default_conf_file(algo: str, env_id: str) -> Path | str | None:
     """
     The hyperparameter file ``train`` uses without ``--conf-file``: this package's ``<algo>.yml`` if it has an entry
-    for ``env_id``, or if rl-zoo3 ships no file for ``algo``. For ``qprop`` on an environment without an entry in
-    ``qprop.yml`` but with a TRPO entry (this package's ``trpo.yml`` or rl-zoo3's): :data:`FALLBACK_CONF`, the module
-    that overlays ``qprop.yml``'s ``default`` entry with TRPO's settings (see :mod:`sb3_qprop.zoo.fallback`).
+    for ``env_id``, or if rl-zoo3 ships no file for ``algo``. For QProp's algorithms (``qprop``, ``qprop-ppo``) on an
+    environment without an entry in their file but with one of their base algorithm (TRPO, PPO; this package's file or
+    rl-zoo3's): the module that overlays the file's ``default`` entry with the base algorithm's settings
+    (:attr:`~sb3_qprop.zoo.fallback.FallbackRule.conf`, see :mod:`sb3_qprop.zoo.fallback`).
 
     :param algo: rl-zoo3 algorithm name
     :param env_id: environment id
@@ -112,8 +74,8 @@ def default_conf_file(algo: str, env_id: str) -> Path | str | None:
         return None
     if env_id in load_entries(path):
         return path
-    if algo == "qprop" and trpo_entry(env_id) is not None:
-        return FALLBACK_CONF
+    if algo in FALLBACKS and base_entry(FALLBACKS[algo].base, env_id) is not None:
+        return FALLBACKS[algo].conf
     zoo_has_file = (zoo_hyperparams_dir() / f"{algo}.yml").is_file()
     return None if zoo_has_file else path
 
