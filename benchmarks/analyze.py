@@ -591,7 +591,7 @@ def aggregate(
             low, high = bootstrap_interval(iqm, [matrix], **interval)
             iqms.append({"score": key, "method": method, "estimate": iqm(matrix), "ci_low": low, "ci_high": high})
         for method, runs in selected.items():
-            if runs[0][0]["algo"] != "qprop":
+            if not runs[0][0]["algo"].startswith("qprop"):  # QProp's methods (qprop, qprop-ppo, their variants)
                 continue
             for baseline in (b for b in BASELINES if b in matrices):
                 pair = [matrices[method], matrices[baseline]]
