@@ -63,6 +63,9 @@ EVAL_FREQ = 20_000
 METHODS = ["qprop", "trpo", "ppo", "qprop-paper-code"]
 #: The grid, in launch order: (algorithms, envs) of each run.py command; each command runs seed-major.
 PLAN = [(["trpo", "ppo"], LAUNCH_ENVS), (["qprop"], LAUNCH_ENVS), (["qprop-paper-code"], ["HalfCheetah-v5", "Humanoid-v5"])]
+#: The run.py variant of the qprop-paper-code line (runs named qprop-paper-code_<env>_s<seed>): the original code's
+#: weighting of the analytic term (biased) with the paper's conservative eta, whatever eta qprop.yml holds
+PAPER_CODE_VARIANT = "\"paper-code=analytic_scaling:'original' eta_mode:'conservative'\""
 #: The run.py options shared by the grid's commands.
 GRID_OPTIONS = (
     f"--seeds {' '.join(map(str, SEEDS))} --steps {STEPS} --eval-freq {EVAL_FREQ} --results benchmarks/results/table1 "
@@ -543,8 +546,9 @@ def progress_markdown(results: list[dict[str, Any]], results_dir: Path | None) -
         "```bash",
     ]
     for algos, envs in PLAN:
-        if algos == ["qprop-paper-code"]:
-            lines.append(f"# then the qprop-paper-code line on {' '.join(envs)}, seeds {' '.join(map(str, SEEDS))}")
+        if algos == ["qprop-paper-code"]:  # QProp's variant "paper-code": the original code's scaling, the paper's eta
+            variant = f"--variants {PAPER_CODE_VARIANT}"
+            lines.append(f"python benchmarks/run.py --algos qprop --envs {' '.join(envs)} {variant} {GRID_OPTIONS}")
         else:
             lines.append(f"python benchmarks/run.py --algos {' '.join(algos)} --envs {' '.join(envs)} {GRID_OPTIONS}")
     lines += ["```", ""]
