@@ -8,8 +8,8 @@ import torch as th
 from torch import nn
 
 from sb3_qprop import QProp
+from sb3_qprop.common.critic import critic_update
 from sb3_qprop.common.fast_critic import FusedCriticTrainer, supports_fused_update
-from sb3_qprop.qprop.qprop import critic_update
 from tests.envs import UInt8ImageEnv
 
 

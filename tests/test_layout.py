@@ -6,6 +6,7 @@ from pathlib import Path
 import sb3_qprop
 from sb3_qprop.common import critic
 from sb3_qprop.qprop import policies
+from sb3_qprop.qprop import qprop as qprop_module
 
 COMMON = Path(sb3_qprop.__file__).parent / "common"
 
@@ -32,8 +33,10 @@ def test_common_does_not_import_the_algorithm():
         assert not upward, f"{path.name} imports {upward}"
 
 
-def test_qnetwork_still_importable_from_policies():
-    assert policies.QNetwork is critic.QNetwork
+def test_no_back_compat_re_exports():
+    """QNetwork and critic_update live in common/critic.py only (no shims in a 0.x package)."""
+    assert "QNetwork" not in policies.__all__ and not hasattr(qprop_module, "critic_update")
+    assert critic.QNetwork.__module__ == "sb3_qprop.common.critic"
 
 
 def test_comments_cite_files_in_the_repository():

@@ -13,7 +13,7 @@ from torch import nn
 
 from sb3_qprop.common.critic import QNetwork
 
-__all__ = ["MlpPolicy", "QNetwork", "QPropPolicy"]  # QNetwork lives in common/critic.py; imported here as before
+__all__ = ["MlpPolicy", "QPropPolicy"]
 
 #: log(sqrt(2 pi)), the constant of the Gaussian log-density, as torch.distributions.Normal.log_prob computes it
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))

@@ -43,7 +43,6 @@ from sb3_qprop.common.control_variate import (
     likelihood_ratio_term,
     taylor_advantage,
 )
-from sb3_qprop.common.critic import critic_update  # noqa: F401 (imported from here before critic_training existed)
 from sb3_qprop.common.critic_training import CriticSettings, target_policy_noise, train_critic
 from sb3_qprop.common.fast_critic import copy_flat_into, fused_update_problem, supports_fused_update
 from sb3_qprop.common.interpolation import (
