@@ -90,6 +90,12 @@ SETTINGS: dict[str, Setting] = {
     "eta_optimal": Setting(dict(eta_mode="optimal")),
     "ppo": Setting(dict(policy_update="ppo", batch_size=16)),
     "ppo_optimal_nu": Setting(dict(policy_update="ppo", eta_mode="optimal", nu=0.5, off_policy_batch_size=64)),
+    # nu != 0 with the trust-region and Adam steps (nu="auto" also fingerprints its running moments)
+    "nu_fixed_trust_region": Setting(
+        dict(nu=0.5, replay_trust_region=True, interpolate_log_std=False, off_policy_batch_size=64, off_policy_window=128)
+    ),
+    "nu_auto_fisher_trust_region": Setting(dict(nu="auto", replay_trust_region=True, off_policy_batch_size=64)),
+    "nu_auto_adam": Setting(dict(policy_update="adam", nu="auto", interpolate_log_std=False, off_policy_batch_size=64)),
 }
 
 
@@ -124,6 +130,14 @@ def _optimizer_chunks(optimizer: th.optim.Optimizer) -> Iterable[bytes]:
             yield _tensor_bytes(value) if isinstance(value, th.Tensor) else repr(value).encode()
 
 
+def _nu_moments_chunks(model: QProp) -> Iterable[bytes]:
+    """The raw bytes of nu="auto"'s running average of the gradient moments (its state across iterations)."""
+    moments = model._nu_moments
+    yield np.asarray(moments.average, dtype=np.float64).tobytes()
+    yield np.asarray(moments.weight, dtype=np.float64).tobytes()
+    yield np.asarray(moments.square_weighted_var, dtype=np.float64).tobytes()
+
+
 def _group_summaries(name: str, params: list[th.Tensor]) -> dict[str, float]:
     flat = th.cat([param.detach().reshape(-1).double() for param in params])
     return {f"{name}/sum": flat.sum().item(), f"{name}/norm": flat.norm().item()}
@@ -145,6 +159,8 @@ def fingerprint(model: QProp, setting: Setting) -> dict[str, Any]:
     }
     if setting.kwargs.get("policy_update", BASE["policy_update"]) in ("adam", "ppo"):
         hashes["actor_optimizer"] = _sha256(_optimizer_chunks(model.actor_optimizer))
+    if setting.kwargs.get("nu") == "auto":
+        hashes["nu_moments"] = _sha256(_nu_moments_chunks(model))
     summaries = {
         **_group_summaries("actor", [param for _, param in policy.actor_named_parameters()]),
         **_group_summaries("value", policy.value_parameters()),
