@@ -132,7 +132,7 @@ def _optimizer_chunks(optimizer: th.optim.Optimizer) -> Iterable[bytes]:
 
 def _nu_moments_chunks(model: QProp) -> Iterable[bytes]:
     """The raw bytes of nu="auto"'s running average of the gradient moments (its state across iterations)."""
-    moments = model._nu_moments
+    moments = model._nu_rule.moments  # type: ignore[union-attr]
     yield np.asarray(moments.average, dtype=np.float64).tobytes()
     yield np.asarray(moments.weight, dtype=np.float64).tobytes()
     yield np.asarray(moments.square_weighted_var, dtype=np.float64).tobytes()

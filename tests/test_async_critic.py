@@ -35,6 +35,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 from sb3_qprop import QProp, QPropPolicy
 from sb3_qprop.common import async_critic
 from sb3_qprop.common.async_critic import CriticProcess, _process_exists
+from sb3_qprop.common.critic_runner import AsynchronousCritic, SynchronousCritic
 from sb3_qprop.qprop import qprop as qprop_module
 
 # fork starts the critic process in milliseconds; spawn (the default) is tested once, end to end
@@ -81,13 +82,23 @@ class ProcessSpy(BaseCallback):
         self.raise_at, self.error, self.stop_at = raise_at, error, stop_at
 
     def _on_step(self) -> bool:
-        critic_process = self.model._critic_process
+        critic_process = _critic_process(self.model)
         if critic_process is not None and critic_process.process not in self.processes:
             self.processes.append(critic_process.process)
         if self.raise_at is not None and self.model.num_timesteps >= self.raise_at:
             assert self.error is not None
             raise self.error
         return self.stop_at is None or self.model.num_timesteps < self.stop_at
+
+
+def _critic_process(model: QProp) -> CriticProcess | None:
+    """:return: the critic process of the model's learn() call (None where there is none yet, or no call)"""
+    return getattr(model._critic_runner, "process", None)
+
+
+def _no_critic_process(model: QProp) -> bool:
+    """:return: whether the model is out of a learn() call with async_critic: the critic trains in this process"""
+    return isinstance(model._critic_runner, SynchronousCritic)
 
 
 def _assert_gone(processes: list) -> None:
@@ -114,7 +125,7 @@ def _assert_gone(processes: list) -> None:
 def test_round_in_critic_process_equals_train_critic(kwargs):
     """
     From the same critic, target, Adam state, actor, replay buffer and VecNormalize statistics, and with the same seed,
-    a round in the critic process gives bit for bit the critic, target, Adam state, loss and mean Q of ``_train_critic``.
+    a round in the critic process gives bit for bit the critic, target, Adam state, loss and mean Q of ``train_critic``.
     """
     kwargs = dict(kwargs)
     env = kwargs.pop("env", "Pendulum-v1")
@@ -140,7 +151,7 @@ def test_round_in_critic_process_equals_train_critic(kwargs):
     model.qf_optimizer.load_state_dict({**model.qf_optimizer.state_dict(), "state": copy.deepcopy(before["optimizer"])})
     np.random.seed(123)
     th.manual_seed(123)
-    loss, q_mean = model._train_critic(300)
+    loss, q_mean = model.train_critic(300)
     assert (result.loss, result.q_mean, result.steps) == (loss, q_mean, 300)
     _assert_same_critic_state(in_process, _critic_state(model))
     assert not _params_equal(before["critic"], in_process["critic"])  # the round did train
@@ -150,7 +161,7 @@ def _params_equal(first: dict[str, th.Tensor], second: dict[str, th.Tensor]) -> 
     return all(th.equal(first[name], second[name]) for name in first)
 
 
-def test_one_iteration_of_lag():
+def test_one_iteration_of_lag(monkeypatch):
     """
     The policy step of iteration k sees the critic of k - 1 rounds, and round k trains on the buffer with batch k and
     with the actor after the policy step of iteration k.
@@ -158,7 +169,7 @@ def test_one_iteration_of_lag():
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
     seen = []  # per policy step: critic updates so far, replay buffer size
     rounds = []  # per round: replay buffer size, actor state at its start
-    policy_batch, start_round = model._policy_batch, model._start_critic_round
+    policy_batch, start_round = model._policy_batch, CriticProcess.start_round
 
     def spy_policy_batch(*args, **kwargs):
         seen.append((model._n_qf_updates, model.replay_buffer.size()))
@@ -167,16 +178,17 @@ def test_one_iteration_of_lag():
     def actor() -> dict[str, th.Tensor]:
         return {name: param.detach().clone() for name, param in model.policy.actor_named_parameters()}
 
-    def spy_start_round(gradient_steps: int) -> None:
+    def spy_start_round(process: CriticProcess, *args, **kwargs) -> None:
         rounds.append((model.replay_buffer.size(), actor()))
-        start_round(gradient_steps)
+        start_round(process, *args, **kwargs)
 
-    model._policy_batch, model._start_critic_round = spy_policy_batch, spy_start_round
+    model._policy_batch = spy_policy_batch
+    monkeypatch.setattr(CriticProcess, "start_round", spy_start_round)
     model.learn(4 * 64)
     assert seen == [(0, 64), (32, 128), (64, 192), (96, 256)]  # synchronous: (32, 64), (64, 128), ...
     assert [size for size, _ in rounds] == [64, 128, 192, 256]
     assert model._n_qf_updates == 4 * 32  # the last round ended before learn() returned
-    assert model._critic_process is None
+    assert _no_critic_process(model)
     _assert_equal_params(rounds[-1][1], actor())  # the last round used the actor after the last policy step
     assert not _params_equal(rounds[-2][1], actor())
 
@@ -225,7 +237,7 @@ def test_no_process_after_learn():
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL).learn(3 * 64, callback=spy)
     assert len(spy.processes) == 1  # one process per learn() call
     _assert_gone(spy.processes)
-    assert model._critic_process is None and model._staged_transitions is None
+    assert _no_critic_process(model)
     assert model.replay_buffer.size() == 3 * 64
 
 
@@ -274,7 +286,7 @@ class KillCriticProcess(BaseCallback):
         self.at, self.after_round, self.process = at, after_round, None
 
     def _on_step(self) -> bool:
-        critic_process = self.model._critic_process
+        critic_process = _critic_process(self.model)
         if self.model.num_timesteps == self.at:
             if self.after_round:
                 assert critic_process._connection.poll(60)  # the round's answer is in the pipe (not read yet)
@@ -298,7 +310,7 @@ def test_killed_critic_process_surfaces(monkeypatch, after_round):
     assert model.num_timesteps == (3 if after_round else 2) * 64  # at the synchronisation after the kill
     _assert_gone([killer.process])
     assert model._n_qf_updates == (2 * 32 if after_round else 0)
-    assert model._critic_process is None
+    assert _no_critic_process(model)
 
 
 def test_diverging_critic_surfaces():
@@ -323,7 +335,7 @@ def test_no_process_after_interrupt(error):
     with pytest.raises(type(error)):
         model.learn(4 * 64, callback=spy)
     _assert_gone(spy.processes)
-    assert model._critic_process is None and model._staged_transitions is None
+    assert _no_critic_process(model)
     assert model.num_timesteps == 2 * 64 + 10
     assert model.replay_buffer.size() == 2 * 64 + 9  # the step the callback interrupted is not stored, as without async
     assert model._n_qf_updates == 32  # the round in flight was dropped
@@ -367,7 +379,7 @@ def test_interrupt_while_waiting_for_a_round(monkeypatch, twice):
     assert model.replay_buffer.size() == 2 * 64  # batch 2, held back during that round, is in the buffer
     assert stopped_after < async_critic.STOP_TIMEOUT / 2  # terminated, not given STOP_TIMEOUT to end the round
     _assert_gone(spy.processes)
-    assert model._critic_process is None and model._staged_transitions is None
+    assert _no_critic_process(model)
 
 
 def test_callback_stop_ends_the_round():
@@ -380,10 +392,11 @@ def test_callback_stop_ends_the_round():
 
 def test_process_stopped_on_garbage_collection():
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **{**SMALL, "async_critic": False}).learn(64)
-    model._critic_process = CriticProcess(
+    model._critic_runner = AsynchronousCritic("fork")
+    model._critic_runner.process = CriticProcess(
         model.policy, model.qf_optimizer, model.replay_buffer, model._critic_settings(), True, "fork"
     )
-    process = model._critic_process.process
+    process = model._critic_runner.process.process
     assert process.is_alive()
     del model
     gc.collect()
@@ -567,7 +580,7 @@ def test_learn_refuses_a_model_loaded_onto_a_gpu(tmp_path):
     model.device = th.device("cuda")  # as QProp.load(path) gives on a machine with a GPU
     with pytest.raises(ValueError, match=r"async_critic needs device='cpu' .*but the model is on cuda.*device='cpu'"):
         model.learn(64)
-    assert model.num_timesteps == 0 and model.replay_buffer is None and model._staged_transitions is None
+    assert model.num_timesteps == 0 and model.replay_buffer is None and _no_critic_process(model)
 
 
 # ------------------------------------------------------------------ save, load, replay buffer
@@ -582,7 +595,7 @@ class SaveDuringLearn(BaseCallback):
 
     def _on_step(self) -> bool:
         if self.model.num_timesteps == self.at:
-            assert self.model._critic_process is not None and self.model._critic_process.busy
+            assert _critic_process(self.model) is not None and _critic_process(self.model).busy
             self.model.save(self.path)
             self.saved_critic = _critic_state(self.model)["critic"]
         return True
@@ -594,7 +607,7 @@ def test_save_load(tmp_path):
     model.save(tmp_path / "after")
     loaded = QProp.load(tmp_path / "after", env=make_vec_env("Pendulum-v1", n_envs=1, seed=0))
     assert loaded.async_critic is True and loaded.async_critic_start_method == "fork"
-    assert loaded._critic_process is None and loaded._staged_transitions is None
+    assert _no_critic_process(loaded)
     _assert_same_critic_state(_critic_state(loaded), _critic_state(model))
     _assert_equal_params(_params(loaded), _params(model))
     # saved during learn(): the critic of the last synchronisation, not a half-trained one
@@ -628,7 +641,7 @@ def test_replay_buffer_larger_than_the_memory_refused(monkeypatch):
     message = r"async_critic: the replay buffer \(buffer_size=10000, n_envs=1\) needs .* in full .*only 0.00 GB of memory"
     with pytest.raises(ValueError, match=message + r".*Lower buffer_size or pass async_critic=False"):
         model.learn(64)
-    assert model.replay_buffer is None and model.num_timesteps == 0 and model._staged_transitions is None
+    assert model.replay_buffer is None and model.num_timesteps == 0 and _no_critic_process(model)
 
 
 def test_critic_process_does_not_write_the_replay_buffer(monkeypatch):

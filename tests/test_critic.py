@@ -56,7 +56,7 @@ def test_n_step_discounts_in_td_target(fused):
             network.joint_net[-1].weight.zero_()
             network.joint_net[-1].bias.fill_(1.0)
     np.random.seed(0)  # the replay buffer samples with numpy's global RNG
-    loss, _ = model._train_critic(1)  # the loss of one step is that of the critic before the step
+    loss, _ = model.train_critic(1)  # the loss of one step is that of the critic before the step
     np.random.seed(0)
     data = model.replay_buffer.sample(model.qf_batch_size)
     assert th.isclose(data.discounts, th.tensor(gamma**3)).float().mean() > 0.5  # mostly full 3-step returns

@@ -9,7 +9,7 @@ from torch.nn import functional as F
 
 from sb3_qprop import QProp
 from sb3_qprop.common.critic import QNetwork, ensemble_critic_update, polyak_lerp_
-from sb3_qprop.common.critic_training import train_critic
+from sb3_qprop.common.critic_training import target_policy_noise, train_critic
 from sb3_qprop.common.fast_critic import FusedCriticTrainer, supports_fused_update
 
 
@@ -54,7 +54,7 @@ def test_target_policy_noise_is_clipped_and_scaled():
     env = gym.make("Pendulum-v1")  # actions in [-2, 2]: half-range 2
     model = QProp("MlpPolicy", env, n_steps=64, target_policy_noise=0.2, target_noise_clip=0.3, seed=0)
     th.manual_seed(0)
-    noise = model._target_policy_noise(th.zeros(100_000, 1))
+    noise = target_policy_noise(th.zeros(100_000, 1), model._critic_settings())
     assert noise.abs().max().item() == pytest.approx(0.3 * 2)
     assert abs(noise.mean().item()) < 0.01
     # away from the clip, a Gaussian of std 0.2 * 2: compare the fraction within one std

@@ -96,7 +96,7 @@ def test_variance_reduction_with_fitted_critic():
     # the cross-fitted eta* finds the critic useful (near 1) and is at most as noisy as both ends (10% tolerance)
     assert variances["optimal"] < 1.1 * min(variances["standard"], variances["none"]), variances
     data = model._time_ordered()
-    eta, *_ = model._policy_batch(data.observations, data.actions, data.advantages, "optimal")
+    eta = model._policy_batch(data, "optimal").eta
     assert 0.7 < eta.mean().item() <= 1.0, eta
 
 

@@ -93,7 +93,7 @@ def test_train_critic_same_with_and_without_fused_path(env):
         model.qf_optimizer.load_state_dict(optimizer_state)
         model.fused_critic = fused
         np.random.seed(1)  # the replay buffer samples with numpy's global RNG
-        loss, q_mean = model._train_critic(300)
+        loss, q_mean = model.train_critic(300)
         results.append(
             (loss, {name: p.detach().clone() for name, p in model.policy.named_parameters() if name.startswith("qf")})
         )

@@ -12,6 +12,8 @@ from stable_baselines3.common.distributions import kl_divergence
 from stable_baselines3.common.logger import configure
 
 from sb3_qprop import QProp
+from sb3_qprop.common import nu as nu_module
+from sb3_qprop.common.fisher import gaussian_fisher_product, hessian_vector_product
 from sb3_qprop.common.interpolation import (
     GradientMoments,
     RunningMean,
@@ -22,7 +24,6 @@ from sb3_qprop.common.interpolation import (
     interpolation_weight,
     mean_and_trace,
 )
-from sb3_qprop.qprop import qprop as qprop_module
 from tests.envs import QuadraticBandit
 
 BATCH = 32
@@ -199,7 +200,7 @@ def _fit_bandit_critic(reward_noise: float) -> QProp:
 def _randomise_critic(model: QProp) -> None:
     """Replace the critic by a random, steep one that stays (no more critic training), and restart nu's averages."""
     model.qf_updates_ratio = 0.0
-    model._nu_moments = RunningMean(0.9)
+    model._nu_rule.moments.reset()  # type: ignore[union-attr]
     with th.no_grad():
         for param in model.policy.qf.parameters():
             param.copy_(3.0 * th.randn_like(param))
@@ -443,13 +444,15 @@ def test_fisher_matrix_product_is_the_trust_region_matrix():
     with th.no_grad():
         old = copy.copy(model.policy.get_distribution(observations))
         old_replay = copy.copy(model.policy.get_distribution(replay_observations))
-    product = model._fisher_matrix_product(actor_params, [observations, replay_observations])
+    named_params = model.policy.actor_named_parameters()
+    product = gaussian_fisher_product(model.policy, named_params, [observations, replay_observations], model.cg_damping)
     vectors = th.randn(3, sum(param.numel() for param in actor_params), generator=th.Generator().manual_seed(10))
     expected = []
     for obs, distribution in ((observations, old), (replay_observations, old_replay)):
         kl = kl_divergence(model.policy.get_distribution(obs), distribution).mean()
         grad_kl = flat_grad(kl, actor_params, create_graph=True, retain_graph=True)
-        expected.append(th.stack([model.hessian_vector_product(actor_params, grad_kl, vector) for vector in vectors]))
+        products = [hessian_vector_product(actor_params, grad_kl, vector, model.cg_damping) for vector in vectors]
+        expected.append(th.stack(products))
     # each hessian_vector_product adds the damping; the sum of the two Fishers is damped once
     assert th.allclose(product(vectors), expected[0] + expected[1] - model.cg_damping * vectors, atol=1e-6)
 
@@ -457,18 +460,20 @@ def test_fisher_matrix_product_is_the_trust_region_matrix():
 def test_auto_nu_skips_non_finite_moments(monkeypatch):
     """Non-finite moments give nu = 0 for the iteration, with a warning, and leave the running average as it was."""
     model = _bandit_model(nu="auto").learn(2 * BATCH)
-    average, weight = model._nu_moments.average.copy(), model._nu_moments.weight
+    moments = model._nu_rule.moments
+    average, weight = moments.average.copy(), moments.weight
     assert weight > 0
 
     def non_finite(*args, **kwargs):
         g_on, g_off, moments = gradient_moments(*args, **kwargs)
         return g_on, g_off, moments._replace(cross=float("nan"))
 
-    monkeypatch.setattr(qprop_module, "gradient_moments", non_finite)
+    monkeypatch.setattr(nu_module, "gradient_moments", non_finite)
     with pytest.warns(RuntimeWarning, match="non-finite gradient moments"):
         model.learn(BATCH, reset_num_timesteps=False)
     assert model._last_nu == 0.0
-    assert np.array_equal(model._nu_moments.average, average) and model._nu_moments.weight == weight
+    assert model._nu_rule.moments is moments
+    assert np.array_equal(moments.average, average) and moments.weight == weight
 
 
 def test_auto_nu_in_the_fisher_metric():
@@ -478,8 +483,8 @@ def test_auto_nu_in_the_fisher_metric():
     """
     model = _fit_bandit_critic(reward_noise=10.0)
     model.nu, model.interpolate_log_std = "auto", True
-    assert model.nu_metric is None and model._nu_metric() == "fisher"
     model.learn(10 * BATCH, reset_num_timesteps=False)
+    assert model.nu_metric is None and model._nu_rule.metric == "fisher"
     assert model._last_nu > 0.6
     _randomise_critic(model)
     model.learn(10 * BATCH, reset_num_timesteps=False)

@@ -13,7 +13,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from sb3_qprop import QProp
-from sb3_qprop.common.fast_critic import unflatten_like
+from sb3_qprop.common.fisher import hessian_vector_product
+from sb3_qprop.common.utils import unflatten_like
 
 
 class _DistributionOf(nn.Module):
@@ -40,7 +41,7 @@ def test_hessian_vector_product_is_the_damped_kl_hessian():
     kl = kl_divergence(model.policy.get_distribution(observations), old_distribution).mean()
     grad_kl = flat_grad(kl, params, create_graph=True, retain_graph=True)
     vector = th.randn(grad_kl.numel(), generator=th.Generator().manual_seed(1))
-    product = model.hessian_vector_product(params, grad_kl, vector)
+    product = hessian_vector_product(params, grad_kl, vector, model.cg_damping)
 
     module = _DistributionOf(model.policy)
 

@@ -12,6 +12,7 @@ from stable_baselines3.common.logger import configure
 
 from sb3_qprop import QProp
 from sb3_qprop.common.control_variate import learning_signal
+from sb3_qprop.common.surrogate import Surrogate
 
 N_STEPS = 128
 NET_ARCH = dict(pi=[16, 16], vf=[16, 16])
@@ -82,11 +83,12 @@ def test_first_minibatch_gradient_is_qprops_estimator():
             param.mul_(3.0)
     estimate = model.estimate_policy_gradient()  # Q-Prop's estimator on a fresh batch (whole-batch normalisation)
     data = next(model.rollout_buffer.get(batch_size=None))
-    eta, _, _, taylor = model._policy_batch(data.observations, data.actions, data.advantages, "standard")
+    batch = model._policy_batch(data, "standard")
+    eta, taylor = batch.eta, batch.taylor_advantages
     assert bool((eta == 1).all()) and float(taylor.abs().max()) > 0
     # the whole batch as one minibatch: PPO's per-minibatch standardisation is the estimator's
     signal, scale = learning_signal(data.advantages, taylor, eta, normalize=True)
-    objective, _ = model._surrogate(data.observations, data.actions, data.old_log_prob, signal, eta, scale, clip_range=0.2)
+    objective, _ = Surrogate(model.policy, data.observations, data.actions, data.old_log_prob, signal, eta, scale)(0.2)
     names, params = zip(*model.policy.actor_named_parameters(), strict=True)
     gradients = th.autograd.grad(objective, params)
     for name, gradient in zip(names, gradients, strict=True):
@@ -104,7 +106,9 @@ def test_clipping_bounds_the_likelihood_ratio_term_only():
             param.mul_(3.0)
     model.estimate_policy_gradient()
     data = next(model.rollout_buffer.get(batch_size=None))
-    eta, signal, scale, _ = model._policy_batch(data.observations, data.actions, data.advantages, "standard")
+    batch = model._policy_batch(data, "standard")
+    eta = batch.eta
+    signal, scale = learning_signal(batch.advantages, batch.taylor_advantages, eta, normalize=True)
     with th.no_grad():
         model.policy.action_net.bias += 1.0  # move the policy: many ratios leave [0.8, 1.2]
         ratio = th.exp(model.policy.get_distribution(data.observations).log_prob(data.actions) - data.old_log_prob)
@@ -113,11 +117,11 @@ def test_clipping_bounds_the_likelihood_ratio_term_only():
     names, params = zip(*model.policy.actor_named_parameters(), strict=True)
     states, actions, old_log_prob = data.observations[clipped], data.actions[clipped], data.old_log_prob[clipped]
     zeros = th.zeros(int(clipped.sum()))
-    ratio_term, _ = model._surrogate(states, actions, old_log_prob, signal[clipped], zeros, scale, clip_range=0.2)
+    ratio_term, _ = Surrogate(model.policy, states, actions, old_log_prob, signal[clipped], zeros, scale)(0.2)
     ratio_gradients = th.autograd.grad(ratio_term, params, allow_unused=True)
     assert all(gradient is None or float(gradient.abs().max()) == 0 for gradient in ratio_gradients)
-    both, _ = model._surrogate(states, actions, old_log_prob, signal[clipped], eta[clipped], scale, clip_range=0.2)
-    analytic, _ = model._surrogate(states, actions, old_log_prob, th.zeros_like(zeros), eta[clipped], scale)
+    both, _ = Surrogate(model.policy, states, actions, old_log_prob, signal[clipped], eta[clipped], scale)(0.2)
+    analytic, _ = Surrogate(model.policy, states, actions, old_log_prob, th.zeros_like(zeros), eta[clipped], scale)()
     both_gradients, analytic_gradients = th.autograd.grad(both, params), th.autograd.grad(analytic, params)
     assert float(th.cat([g.flatten() for g in analytic_gradients]).norm()) > 0
     for name, left, right in zip(names, both_gradients, analytic_gradients, strict=True):

@@ -86,7 +86,8 @@ def test_save_load_interpolation_and_twin_critics(tmp_path):
     names = ("nu", "nu_metric", "off_policy_batch_size", "off_policy_window", "nu_horizon", "target_policy_noise")
     for name in (*names, "_last_nu"):
         assert getattr(loaded, name) == getattr(model, name), name
-    assert np.array_equal(loaded._nu_moments.average, model._nu_moments.average) and model._nu_moments.weight > 0
+    moments, loaded_moments = model._nu_rule.moments, loaded._nu_rule.moments
+    assert np.array_equal(loaded_moments.average, moments.average) and moments.weight > 0
     assert len(loaded.policy.qf_twins) == 1
     for name, value in _params(loaded).items():
         assert th.equal(value, _params(model)[name]), name

@@ -11,6 +11,8 @@ from typing import NamedTuple
 import torch as th
 
 ETA_MODES = ("standard", "conservative", "aggressive", "optimal", "none")
+#: eta_mode="optimal": contiguous time segments of the batch, each fold's eta* estimated on the others
+OPTIMAL_ETA_FOLDS = 8
 
 
 def taylor_advantage(action_gradient: th.Tensor, actions: th.Tensor, mean_actions: th.Tensor) -> th.Tensor:

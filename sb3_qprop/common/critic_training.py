@@ -1,8 +1,9 @@
 """
 One round of critic training (paper Eq. 13), as a function of the policy, the critic's optimizer and the replay buffer.
 
-``QProp._train_critic`` calls it in the main process; with ``QProp(async_critic=True)`` the critic process
-(:mod:`sb3_qprop.common.async_critic`) calls it on its copies of the same state, so that both paths run the same code.
+``QProp.train_critic`` and the synchronous critic (:mod:`sb3_qprop.common.critic_runner`) call it in the main process;
+with ``QProp(async_critic=True)`` the critic process (:mod:`sb3_qprop.common.async_critic`) calls it on its copies of
+the same state, so that both paths run the same code.
 """
 
 import copy

@@ -27,6 +27,7 @@ import torch as th
 from torch import nn
 
 from sb3_qprop.common.critic import QNetwork, critic_update, polyak_lerp_
+from sb3_qprop.common.utils import copy_flat_into, unflatten_like
 
 
 def _private_op(get: Callable[[], Callable]) -> Callable | None:
@@ -75,22 +76,6 @@ def supports_fused_update(qfs: nn.Module | list[nn.Module], optimizer: th.optim.
         and not isinstance(group["lr"], th.Tensor)
         and len(group["params"]) == sum(len(list(qf.parameters())) for qf in qfs)
     )
-
-
-def unflatten_like(flat: th.Tensor, like: list[th.Tensor]) -> list[th.Tensor]:
-    """:return: views of consecutive slices of ``flat`` shaped like the tensors of ``like``"""
-    views, start = [], 0
-    for tensor in like:
-        views.append(flat[start : start + tensor.numel()].view_as(tensor))
-        start += tensor.numel()
-    return views
-
-
-def copy_flat_into(tensors: list[th.Tensor], flat: th.Tensor) -> None:
-    """Copy the consecutive slices of ``flat`` into ``tensors`` in place (their storage is kept)."""
-    with th.no_grad():
-        for tensor, view in zip(tensors, unflatten_like(flat, tensors), strict=True):
-            tensor.copy_(view)
 
 
 class _FlatLayers:

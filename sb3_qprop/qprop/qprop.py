@@ -1,21 +1,19 @@
 import copy
+import dataclasses
 import inspect
 import multiprocessing
-import time
 import warnings
 from collections import deque
-from collections.abc import Callable
 from functools import partial
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from sb3_contrib.common.utils import conjugate_gradient_solver, flat_grad
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer, RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
-from stable_baselines3.common.distributions import Distribution, kl_divergence
+from stable_baselines3.common.distributions import kl_divergence
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -25,48 +23,36 @@ from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_qprop.common.async_critic import (
-    START_METHODS,
-    CriticProcess,
-    StagedTransitions,
-    check_device,
-    check_main_module,
-    check_shared_memory,
-)
+from sb3_qprop.common.async_critic import check_device, check_main_module, check_shared_memory
 from sb3_qprop.common.control_variate import (
     ETA_MODES,
+    OPTIMAL_ETA_FOLDS,
     control_variate_stats,
     control_variate_weights,
     cross_fitted_eta,
     fold_index,
-    learning_signal,
-    likelihood_ratio_term,
     taylor_advantage,
 )
-from sb3_qprop.common.critic_training import CriticSettings, target_policy_noise, train_critic
-from sb3_qprop.common.fast_critic import copy_flat_into, fused_update_problem, supports_fused_update
-from sb3_qprop.common.interpolation import (
-    RunningMean,
-    batched_conjugate_gradient,
-    gradient_moments,
-    interpolation_weight,
+from sb3_qprop.common.critic_runner import (
+    AsynchronousCritic,
+    CriticRound,
+    CriticRunner,
+    RoundReport,
+    SynchronousCritic,
+    run_round,
 )
+from sb3_qprop.common.critic_training import CriticSettings
+from sb3_qprop.common.fast_critic import fused_update_problem, supports_fused_update
+from sb3_qprop.common.fisher import gaussian_fisher_product
+from sb3_qprop.common.interpolation import batched_conjugate_gradient
+from sb3_qprop.common.nu import AUTO_NU_FISHER_STATES, NuRule, make_nu_rule
+from sb3_qprop.common.policy_step import AdamStep, PolicyStep, PolicyStepProblem, PPOStep, TrustRegionStep
+from sb3_qprop.common.surrogate import PolicyBatch, Surrogate
+from sb3_qprop.common.utils import check_finite, evenly_spaced, flat_gradient, gradients, is_weight
+from sb3_qprop.qprop.hyperparameters import check_batch_size, check_hyperparameters
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
 SelfQProp = TypeVar("SelfQProp", bound="QProp")
-
-POLICY_UPDATES = ("trpo", "adam", "ppo")
-ANALYTIC_SCALINGS = ("consistent", "original")
-NU_METRICS = ("euclidean", "fisher")
-#: nu="auto": time segments of the batch (and groups of replay states) for tr S, the decay of the averages, and the
-#: standard errors below which the critic's evidence B counts as 0 (:func:`~sb3_qprop.common.interpolation.confident_moments`)
-AUTO_NU_SEGMENTS = 8
-AUTO_NU_DECAY = 0.9
-AUTO_NU_CONFIDENCE = 2.0
-#: nu_metric="fisher": states of each set (batch, replay) on which the metric's Fisher is estimated, evenly spaced
-AUTO_NU_FISHER_STATES = 1024
-#: eta_mode="optimal": contiguous time segments of the batch, each fold's eta* estimated on the others
-OPTIMAL_ETA_FOLDS = 8
 
 
 class QProp(OnPolicyAlgorithm):
@@ -323,7 +309,7 @@ class QProp(OnPolicyAlgorithm):
         self.async_critic_start_method = async_critic_start_method
         self.replay_buffer_class = replay_buffer_class
         self.replay_buffer_kwargs = replay_buffer_kwargs or {}
-        self._check_hyperparameters()
+        check_hyperparameters(self)
         if async_critic:
             check_device(get_device(device), requested=device)  # and in learn(): load() restores device="auto"
         self._check_policy_class(policy)
@@ -354,132 +340,21 @@ class QProp(OnPolicyAlgorithm):
             _init_setup_model=False,
             supported_action_spaces=(spaces.Box,),
         )
-        # nu="auto": the gradient moments averaged across iterations, and the nu of the last iteration
-        self._nu_moments = RunningMean(AUTO_NU_DECAY)
-        self._last_nu = 0.0
+        self._nu_rule: NuRule | None = None  # how nu was chosen last (with nu="auto", its running moments)
+        self._last_nu = 0.0  # the nu of the last iteration
         self._estimate_replay_observations: th.Tensor | None = None  # the replay states of estimate_policy_gradient
         self.replay_buffer = None
         self._n_qf_updates = 0
         self._fused_critic_works: bool | None = None  # checked at the first critic round (see _use_fused_critic)
-        # async_critic: the critic process (while learn() runs), the transitions held back from the replay buffer
-        # while a round reads it (not None exactly while learn() runs), and the timings of the rounds
-        self._critic_process: CriticProcess | None = None
-        self._staged_transitions: StagedTransitions | None = None
+        # where the critic trains: in this process, or (inside learn() with async_critic) in its own; the timings of
+        # the rounds in the critic process
+        self._critic_runner: CriticRunner = SynchronousCritic()
         self._async_critic_stats = _new_async_critic_stats()
-
-        if self.env is not None and normalize_advantage and self.n_steps * self.env.num_envs < 2:
-            raise ValueError(
-                "normalize_advantage needs n_steps * n_envs > 1 to compute a standard deviation, "
-                f"got n_steps={self.n_steps} and n_envs={self.env.num_envs}"
-            )
-        if self.env is not None and self.nu == "auto" and self.n_steps * self.env.num_envs < AUTO_NU_SEGMENTS:
-            raise ValueError(
-                f"nu='auto' splits the batch into {AUTO_NU_SEGMENTS} time segments: n_steps * n_envs must be at least "
-                f"{AUTO_NU_SEGMENTS}, got n_steps={self.n_steps} and n_envs={self.env.num_envs}"
-            )
-        if self.env is not None and self.eta_mode == "optimal" and self.n_steps * self.env.num_envs < OPTIMAL_ETA_FOLDS:
-            raise ValueError(
-                f"eta_mode='optimal' cross-fits over {OPTIMAL_ETA_FOLDS} folds of the batch: n_steps * n_envs must be at "
-                f"least {OPTIMAL_ETA_FOLDS}, got n_steps={self.n_steps} and n_envs={self.env.num_envs}"
-            )
+        if self.env is not None:
+            check_batch_size(self, self.env.num_envs)
 
         if _init_setup_model:
             self._setup_model()
-
-    def _check_hyperparameters(self) -> None:
-        """Raise a ValueError naming the first bad hyperparameter."""
-        choices = {
-            "eta_mode": ETA_MODES,
-            "policy_update": POLICY_UPDATES,
-            "analytic_scaling": ANALYTIC_SCALINGS,
-            "nu_metric": (None, *NU_METRICS),
-        }
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"Unknown {name} {getattr(self, name)!r}, expected one of {allowed}")
-        if self.target_kl is None and self.policy_update != "ppo":
-            raise ValueError(f"target_kl=None (no early stop) is for policy_update='ppo' only, got {self.policy_update!r}")
-        if not (_is_count(self.n_epochs)):
-            raise ValueError(f"n_epochs must be an integer >= 1, got {self.n_epochs!r}")
-        if not (callable(self.clip_range) or (_is_number(self.clip_range) and self.clip_range > 0)):
-            raise ValueError(f"clip_range must be a positive float or a schedule, got {self.clip_range!r}")
-        for name in ("ent_coef", "vf_coef"):
-            if not (_is_number(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ValueError(f"{name} must be a non-negative float, got {getattr(self, name)!r}")
-        if not (_is_number(self.max_grad_norm) and self.max_grad_norm > 0):
-            raise ValueError(f"max_grad_norm must be a positive float, got {self.max_grad_norm!r}")
-        positive = [
-            "n_steps",
-            "batch_size",
-            *(["target_kl"] if self.target_kl is not None else []),
-            "cg_max_steps",
-            "line_search_max_iter",
-            "policy_learning_rate",
-            "policy_gradient_steps",
-            "qf_learning_rate",
-            "qf_batch_size",
-            "buffer_size",
-            "nu_horizon",
-        ]
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in (
-            "n_value_updates",
-            "cg_damping",
-            "qf_updates_ratio",
-            "learning_starts",
-            "target_policy_noise",
-            "target_noise_clip",
-        ):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
-        for name in ("gamma", "gae_lambda"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if not 0 < self.tau <= 1:
-            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        if not 0 < self.line_search_shrinking_factor < 1:
-            raise ValueError(f"line_search_shrinking_factor must be in (0, 1), got {self.line_search_shrinking_factor}")
-        if not (self.nu == "auto" or _is_weight(self.nu)):
-            raise ValueError(f"nu must be a float in [0, 1] or 'auto', got {self.nu!r}")
-        if self.nu_metric == "fisher" and self.policy_update != "trpo":
-            raise ValueError(
-                f"nu_metric='fisher' is the metric of the trust-region step, but policy_update={self.policy_update!r}: "
-                "use nu_metric='euclidean'"
-            )
-        if not _is_count(self.off_policy_batch_size):
-            raise ValueError(f"off_policy_batch_size must be an integer >= 1, got {self.off_policy_batch_size!r}")
-        if self.nu == "auto" and self.off_policy_batch_size < AUTO_NU_SEGMENTS:
-            # an empty group of replay states would give a zero gradient, shrinking g_off and inflating its variance
-            raise ValueError(
-                f"nu='auto' splits the replay states into {AUTO_NU_SEGMENTS} groups: off_policy_batch_size must be at "
-                f"least {AUTO_NU_SEGMENTS}, got {self.off_policy_batch_size}"
-            )
-        if not (self.off_policy_window is None or _is_count(self.off_policy_window)):
-            raise ValueError(f"off_policy_window must be an integer >= 1, got {self.off_policy_window!r}")
-        if self.qf_batch_size > self.buffer_size:
-            raise ValueError(f"qf_batch_size={self.qf_batch_size} is larger than buffer_size={self.buffer_size}")
-        if self.replay_buffer_kwargs.get("gamma", self.gamma) != self.gamma:
-            raise ValueError(
-                f"replay_buffer_kwargs has gamma={self.replay_buffer_kwargs['gamma']}, but gamma={self.gamma}: the "
-                "critic's n-step targets would use another discount than the advantages (leave it out to use gamma)"
-            )
-        if not isinstance(self.async_critic, bool):
-            raise ValueError(f"async_critic must be True or False, got {self.async_critic!r}")
-        if self.async_critic_start_method not in START_METHODS:
-            raise ValueError(
-                f"Unknown async_critic_start_method {self.async_critic_start_method!r}, expected one of {START_METHODS}"
-            )
-        if self.async_critic and self.async_critic_start_method not in multiprocessing.get_all_start_methods():
-            raise ValueError(
-                f"async_critic_start_method={self.async_critic_start_method!r} is not available on this platform "
-                f"(available: {multiprocessing.get_all_start_methods()})"
-            )
-        if self.learning_starts > self.buffer_size:
-            raise ValueError(
-                f"learning_starts={self.learning_starts} exceeds buffer_size={self.buffer_size}: the critic would never train"
-            )
 
     def _check_policy_class(self, policy: str | type[BasePolicy]) -> None:
         """Raise a TypeError unless ``policy`` is (or names) a ``QPropPolicy``: Q-Prop needs its critic ``qf``."""
@@ -573,15 +448,14 @@ class QProp(OnPolicyAlgorithm):
             clipped_actions = np.clip(actions, self.action_space.low, self.action_space.high)  # type: ignore[union-attr]
 
             new_obs, rewards, dones, infos = env.step(clipped_actions)
-            _check_finite(new_obs, "observations", self.num_timesteps)
-            _check_finite(rewards, "rewards", self.num_timesteps)
+            check_finite(new_obs, "observations", self.num_timesteps)
+            check_finite(rewards, "rewards", self.num_timesteps)
 
             self.num_timesteps += env.num_envs
 
             callback.update_locals(locals())
             if not callback.on_step():
-                if self._staged_transitions is not None:
-                    self._finish_critic_round(log=False)  # learn() stops here: its last round ends before it returns
+                self._record_critic_round(self._critic_runner.finish(), log=False)  # learn()'s last round ends first
                 return False
 
             self._update_info_buffer(infos, dones)
@@ -611,7 +485,7 @@ class QProp(OnPolicyAlgorithm):
             if store_transitions:
                 assert self.replay_buffer is not None
                 # async_critic: held back while the critic process reads the replay buffer, added by train()
-                replay_buffer = self.replay_buffer if self._staged_transitions is None else self._staged_transitions
+                replay_buffer = self._critic_runner.transitions_buffer(self.replay_buffer)
                 # Stores original obs/reward (VecNormalize), terminal observations and timeouts; updates _last_obs.
                 OffPolicyAlgorithm._store_transition(
                     self,  # type: ignore[arg-type]
@@ -636,34 +510,51 @@ class QProp(OnPolicyAlgorithm):
         callback.on_rollout_end()
         return True
 
-    # ------------------------------------------------------------------ critic Q_w (Eq. 13)
+    # ------------------------------------------------------------------ 1. the critic Q_w (Eq. 13)
 
-    def _train_critic(self, gradient_steps: int) -> tuple[float, float]:
+    def train_critic(self, gradient_steps: int) -> tuple[float, float]:
         """
-        A round of critic training (Eq. 13) in this process: :func:`~sb3_qprop.common.critic_training.train_critic` on
-        the replay buffer (minibatches from numpy's global generator), through :class:`FusedCriticTrainer` where
-        ``_use_fused_critic()``.
+        A round of critic training (Eq. 13) in this process: ``gradient_steps`` steps on minibatches of
+        ``qf_batch_size`` from the replay buffer (drawn with numpy's global generator), through the fused trainer
+        where it works (``fused_critic``). ``train()`` runs one each iteration; this runs one more, e.g. to fit the
+        critic to a loaded replay buffer.
 
-        If the loss or the parameters are not finite at the end of the round, it raises a ValueError and leaves
-        the critic, its target and its optimizer as they were before the round.
+        If the loss or the parameters are not finite at the end of the round, it raises a ValueError and leaves the
+        critic, its target and its optimizer as they were before the round.
 
         :return: mean critic loss over the steps, and mean Q_w(s, a) over the last chunk after training
         """
+        if self.replay_buffer is None:
+            raise ValueError("train_critic needs a replay buffer: train the model first (or load a replay buffer)")
+        loss, q_mean = run_round(self._critic_round(gradient_steps))  # type: ignore[arg-type]
+        self._n_qf_updates += gradient_steps
+        return loss, q_mean
+
+    def _critic_round(self, gradient_steps: int | None = None) -> CriticRound | None:
+        """
+        :param gradient_steps: the round's steps; None: this iteration's, ``round(qf_updates_ratio * n_steps * n_envs)``,
+            once the replay buffer holds ``learning_starts`` transitions (and a minibatch)
+        :return: the critic round, or None where none is due
+        """
         assert self.replay_buffer is not None
-        result = train_critic(
+        if gradient_steps is None:
+            gradient_steps = round(self.qf_updates_ratio * self.n_steps * self.n_envs)
+            filled = self.replay_buffer.size() * self.n_envs >= max(self.learning_starts, self.qf_batch_size)
+            if gradient_steps == 0 or not filled:
+                return None
+        return CriticRound(
             self.policy,
             self.qf_optimizer,
             self.replay_buffer,
             self._vec_normalize_env,
             self._critic_settings(),
-            gradient_steps,
             self._use_fused_critic(),
+            gradient_steps,
             self.num_timesteps,
         )
-        self._n_qf_updates += gradient_steps
-        return result
 
     def _critic_settings(self) -> CriticSettings:
+        """:return: the critic's hyperparameters, as a critic round takes them"""
         return CriticSettings(
             batch_size=self.qf_batch_size,
             gamma=self.gamma,
@@ -674,68 +565,25 @@ class QProp(OnPolicyAlgorithm):
             action_high=np.asarray(self.action_space.high),  # type: ignore[union-attr]
         )
 
-    # ------------------------------------------------------------------ async_critic: the critic in its own process
-
-    def _start_critic_round(self, gradient_steps: int) -> None:
-        """
-        Start a round of critic training in the critic process (started first if need be) on the replay buffer as it is
-        now and with the actor as it is now; it runs until :meth:`_finish_critic_round`.
-        """
-        assert self.replay_buffer is not None
-        if self._critic_process is None:
-            self._critic_process = CriticProcess(
-                self.policy,
-                self.qf_optimizer,
-                self.replay_buffer,
-                self._critic_settings(),
-                self._use_fused_critic(),
-                self.async_critic_start_method,
-            )
-        # the round's seed from the model's seeded generator, so that the same seed gives the same rounds
-        seed = int(np.random.randint(2**31 - 1))
-        self._critic_process.start_round(
-            self.policy,
-            self.qf_optimizer,
-            seed,
-            gradient_steps,
-            self.replay_buffer,
-            self._vec_normalize_env,
-            self.num_timesteps,
-        )
-
-    def _finish_critic_round(self, log: bool) -> None:
-        """
-        Wait for the running critic round (if any) and copy its critic, target and Adam state into the model. An error
-        of the round (a diverged critic, an exception) is raised here, with the critic process's traceback as its
-        cause; the model's critic is then left as it was before the round.
-
-        :param log: record the round's loss and timings
-        """
-        process = self._critic_process
-        if process is None or not process.busy:
+    def _record_critic_round(self, report: RoundReport | None, log: bool) -> None:
+        """Count the steps of a round that ended (if one did) and, with ``log``, record its loss (and timings)."""
+        if report is None:
             return
-        start = time.perf_counter()
-        result = process.wait()
-        wait_time = time.perf_counter() - start
-        process.adopt(self.policy, self.qf_optimizer)
-        self._n_qf_updates += result.steps
-        stats = self._async_critic_stats
-        stats["rounds"] += 1
-        stats["wait_seconds"] += wait_time
-        stats["round_seconds"] += result.seconds
-        if process.startup_seconds is not None:
-            stats["startup_seconds"] = process.startup_seconds
+        self._n_qf_updates += report.steps
+        in_process = report.wait_seconds is not None  # a round of the critic process
+        if in_process:
+            stats = self._async_critic_stats
+            stats["rounds"] += 1
+            stats["wait_seconds"] += report.wait_seconds
+            stats["round_seconds"] += report.round_seconds
+            if report.startup_seconds is not None:
+                stats["startup_seconds"] = report.startup_seconds
         if log:
-            self.logger.record("train/qf_loss", result.loss)
-            self.logger.record("train/q_mean", result.q_mean)
-            self.logger.record("train/critic_wait_time", wait_time)
-            self.logger.record("train/critic_round_time", result.seconds)
-
-    def _close_critic_process(self) -> None:
-        """Stop the critic process, if there is one (terminating a round that is still running), and wait until it is gone."""
-        process, self._critic_process = self._critic_process, None
-        if process is not None:
-            process.close()
+            self.logger.record("train/qf_loss", report.loss)
+            self.logger.record("train/q_mean", report.q_mean)
+            if in_process:
+                self.logger.record("train/critic_wait_time", report.wait_seconds)
+                self.logger.record("train/critic_round_time", report.round_seconds)
 
     def _use_fused_critic(self) -> bool:
         """
@@ -756,21 +604,14 @@ class QProp(OnPolicyAlgorithm):
                 )
         return self._fused_critic_works
 
-    def _target_policy_noise(self, actions: th.Tensor) -> th.Tensor:
-        """TD3's target policy smoothing: clip(N(0, sigma), -c, c), in units of the action space's half-range."""
-        return target_policy_noise(actions, self._critic_settings())
+    # ------------------------------------------------------------------ 2. the control variate (Eq. 7-9) and nu (Eq. 17)
 
-    # ------------------------------------------------------------------ policy step (Eq. 9)
-
-    def _policy_batch(
-        self, observations: th.Tensor, actions: th.Tensor, advantages: th.Tensor, eta_mode: str
-    ) -> tuple[th.Tensor, th.Tensor, float, th.Tensor]:
+    def _policy_batch(self, rollout_data: RolloutBufferSamples, eta_mode: str) -> PolicyBatch:
         """
-        A_bar (Eq. 8) from the current critic, eta (Section 3.2; for ``"optimal"`` cross-fitted over
-        ``OPTIMAL_ETA_FOLDS`` contiguous folds of the batch) and the learning signal l with the analytic scale c.
-
-        :return: (eta, learning signal, analytic scale, A_bar)
+        The batch with A_bar (Eq. 8) from the current critic and eta (Section 3.2; for ``"optimal"`` cross-fitted over
+        ``OPTIMAL_ETA_FOLDS`` contiguous folds of the batch, which must then be in time order, :meth:`_time_ordered`).
         """
+        observations, actions, advantages = rollout_data.observations, rollout_data.actions, rollout_data.advantages
         with th.no_grad():
             mean_actions = self.policy.mean_actions(observations)
         if eta_mode == "none":
@@ -779,56 +620,18 @@ class QProp(OnPolicyAlgorithm):
             mean_actions.requires_grad_(True)
             action_gradient = th.autograd.grad(self.policy.qf(observations, mean_actions).sum(), mean_actions)[0]
             taylor_adv = taylor_advantage(action_gradient, actions, mean_actions.detach())
-        if eta_mode == "optimal":  # the batch is in time order (_time_ordered), so the folds are time segments
+        if eta_mode == "optimal":
             eta = cross_fitted_eta(advantages, taylor_adv, OPTIMAL_ETA_FOLDS).per_sample
         else:
             eta = control_variate_weights(advantages, taylor_adv, eta_mode)
-        signal, scale = learning_signal(
-            advantages, taylor_adv, eta, self.normalize_advantage, consistent_scaling=self.analytic_scaling == "consistent"
-        )
-        return eta, signal, scale, taylor_adv
+        return PolicyBatch(observations, actions, rollout_data.old_log_prob, advantages, rollout_data.returns, taylor_adv, eta)
 
-    def _surrogate(
-        self,
-        observations: th.Tensor,
-        actions: th.Tensor,
-        old_log_prob: th.Tensor,
-        signal: th.Tensor,
-        eta: th.Tensor,
-        analytic_scale: float,
-        nu: float = 0.0,
-        replay_observations: th.Tensor | None = None,
-        clip_range: float | None = None,
-    ) -> tuple[th.Tensor, Distribution]:
+    def _time_ordered(self) -> RolloutBufferSamples:
         """
-        L(theta) = (1 - nu) (mean[ratio * l] + c * mean[eta * Q_w(s, mu_theta(s))]) + nu * c * mean_replay[Q_w(s, mu_theta(s))]
-        (+ nu * mean[ratio_sigma * l] with ``interpolate_log_std=False``, ratio_sigma with mu held at its current value)
-
-        Its gradient at theta_old is g(nu) of Eq. 17 (times c where l was standardised): the on-policy part is Eq. 9,
-        the replay part the deterministic policy gradient on the replay states. With nu = 0 the replay part is not
-        computed. With ``clip_range`` (PPO) each mean[ratio * l] is PPO's mean[min(ratio l, clip(ratio, 1 -+ eps) l)],
-        which has the same gradient at theta_old (ratio 1).
+        The whole batch in the rollout buffer's env-major order (after ``get()``), in which contiguous slices are time
+        segments of one env: the segments of nu="auto" and the folds of eta_mode="optimal".
         """
-        distribution = self.policy.get_distribution(observations)
-        ratio = th.exp(distribution.log_prob(actions) - old_log_prob)
-        objective = likelihood_ratio_term(ratio, signal, clip_range)
-        if bool((eta != 0).any()):
-            mean_actions = distribution.distribution.mean  # type: ignore[attr-defined]
-            objective = objective + analytic_scale * (eta * self.policy.qf(observations, mean_actions)).mean()
-        if nu > 0:
-            assert replay_observations is not None
-            objective = (1 - nu) * objective + nu * self._off_policy_objective(replay_observations, analytic_scale)
-            if not self.interpolate_log_std:
-                # The off-policy term says nothing about sigma: give the log-std its on-policy gradient at full weight,
-                # by adding nu times the likelihood-ratio term with mu held fixed (same gradient for log_std, none for mu).
-                normal = distribution.distribution  # type: ignore[attr-defined]
-                log_prob = th.distributions.Normal(normal.mean.detach(), normal.stddev).log_prob(actions).sum(dim=-1)
-                objective = objective + nu * likelihood_ratio_term(th.exp(log_prob - old_log_prob), signal, clip_range)
-        return objective, distribution
-
-    def _off_policy_objective(self, replay_observations: th.Tensor, analytic_scale: float) -> th.Tensor:
-        """c * mean_replay[Q_w(s, mu_theta(s))], whose gradient is the off-policy term of Eq. 17 (times c)"""
-        return analytic_scale * self.policy.qf(replay_observations, self.policy.mean_actions(replay_observations)).mean()
+        return self.rollout_buffer._get_samples(np.arange(self.rollout_buffer.buffer_size * self.n_envs))
 
     def _replay_observations(self, exclude_rows: int = 0) -> th.Tensor | None:
         """
@@ -854,28 +657,17 @@ class QProp(OnPolicyAlgorithm):
         indices = (buffer.pos - 1 - steps_back) % buffer.buffer_size
         return buffer._get_samples(indices, env=env).observations.float()
 
-    def _interpolation_weight(
-        self,
-        rollout_data: RolloutBufferSamples,
-        signal: th.Tensor,
-        eta: th.Tensor,
-        analytic_scale: float,
-        replay_observations: th.Tensor,
-        actor_params: list[nn.Parameter],
-        fisher_states: list[th.Tensor] | None = None,
+    def _choose_nu(
+        self, rule: NuRule, surrogate: Surrogate, replay_observations: th.Tensor, actor_params: list[nn.Parameter]
     ) -> float:
         """
-        The nu of this iteration: ``self.nu``, or for ``"auto"`` the nu that maximises the expected cosine of
-        ``nu_horizon`` steps of g(nu) with the true gradient (:func:`~sb3_qprop.common.interpolation.interpolation_weight`),
-        from ``AUTO_NU_SEGMENTS`` time segments of the batch (``rollout_data`` in the buffer's env-major order) and as
-        many groups of the replay states, the moments averaged across iterations.
-
-        Also logs the off-policy term's share of the gradient, |nu g_off| / (|(1 - nu) g_on| + |nu g_off|).
-
-        :param fisher_states: for ``nu_metric="fisher"``: the sets of states whose KL the trust-region step bounds
-            (the batch states, and the replay states with ``replay_trust_region``)
+        The nu of this iteration, by ``rule`` (:mod:`sb3_qprop.common.nu`), from the gradients of the on-policy
+        surrogate on the rule's time segments of the batch (which is then in time order) and of the off-policy objective
+        on as many groups of the replay states. With ``interpolate_log_std=False`` the log-std's coordinates are left
+        out of both. The Fisher metric's F is that of the trust-region step, estimated on ``AUTO_NU_FISHER_STATES``
+        evenly spaced states of each set whose KL the step bounds (the batch, and the replay states with
+        ``replay_trust_region``).
         """
-        n_segments = AUTO_NU_SEGMENTS if self.nu == "auto" else 1
         # the coordinates that nu weighs: all of the actor's, or without the log-std (interpolate_log_std=False)
         weighed = th.cat(
             [
@@ -884,330 +676,99 @@ class QProp(OnPolicyAlgorithm):
             ]
         )
         on_policy, off_policy = [], []
-        segments = th.arange(len(signal), device=signal.device).tensor_split(n_segments)
-        for segment, replay_group in zip(segments, replay_observations.tensor_split(n_segments), strict=True):
-            objective, _ = self._surrogate(
-                rollout_data.observations[segment],
-                rollout_data.actions[segment],
-                rollout_data.old_log_prob[segment],
-                signal[segment],
-                eta[segment],
-                analytic_scale,
+        segments = th.arange(len(surrogate.signal), device=surrogate.signal.device).tensor_split(rule.n_segments)
+        for segment, replay_group in zip(segments, replay_observations.tensor_split(rule.n_segments), strict=True):
+            objective, _ = surrogate.on_policy_part(segment)()
+            on_policy.append(flat_gradient(objective, actor_params) * weighed)
+            off_policy.append(flat_gradient(surrogate.off_policy_part(replay_group), actor_params) * weighed)
+
+        def dual(vectors: th.Tensor) -> th.Tensor:
+            # F^-1 v by CG; the Fisher of a Gaussian policy is block-diagonal in (mu, log sigma), so F^-1 maps the mean
+            # network's coordinates to themselves and a masked-out log-std stays 0
+            state_sets = [surrogate.observations] + ([replay_observations] if self.replay_trust_region else [])
+            subsets = [states[evenly_spaced(len(states), AUTO_NU_FISHER_STATES)] for states in state_sets]
+            product = gaussian_fisher_product(self.policy, self.policy.actor_named_parameters(), subsets, self.cg_damping)
+            return batched_conjugate_gradient(product, vectors, self.cg_max_steps) * weighed
+
+        return rule(th.stack(on_policy), th.stack(off_policy), dual, self.logger)
+
+    def _surrogate(self, eta_mode: str) -> tuple[PolicyBatch, Surrogate]:
+        """
+        The batch of this iteration with its control variate, and the surrogate on it: with the off-policy term (Eq. 17)
+        once the critic is trained and the nu rule draws replay states, from the batches before this one.
+        """
+        # the nu rule of the hyperparameters as they are now (nu="auto" continues its running moments);
+        # nu_metric=None: the metric of the policy step (the Fisher's for the trust region)
+        metric = self.nu_metric or ("fisher" if self.policy_update == "trpo" else "euclidean")
+        rule = self._nu_rule = make_nu_rule(self.nu, self.nu_horizon, metric, previous=self._nu_rule)
+        rollout_data = next(self.rollout_buffer.get(batch_size=None))
+        critic_trained = self._n_qf_updates > 0
+        if eta_mode == "optimal" or (rule.n_segments > 1 and critic_trained):
+            rollout_data = self._time_ordered()  # the folds and segments are then time segments
+        batch = self._policy_batch(rollout_data, eta_mode)
+        surrogate = Surrogate.of_batch(
+            self.policy,
+            batch,
+            self.normalize_advantage,
+            self.analytic_scaling == "consistent",
+            interpolate_log_std=self.interpolate_log_std,
+        )
+        replay_observations = None
+        if rule.draws_replay_states and critic_trained:
+            # states of the batches before this one (None while the buffer holds this batch only)
+            replay_observations = self._replay_observations(exclude_rows=self.n_steps)
+        nu = 0.0
+        if replay_observations is not None:
+            actor_params = [param for _, param in self.policy.actor_named_parameters()]
+            nu = self._choose_nu(rule, surrogate, replay_observations, actor_params)
+        self._last_nu = nu
+        return batch, dataclasses.replace(surrogate, nu=nu, replay_observations=replay_observations)
+
+    # ------------------------------------------------------------------ 3. the policy step, 4. the value function
+
+    def _policy_step(self) -> PolicyStep:
+        """:return: the policy step of this iteration (``policy_update``), with the hyperparameters as they are now"""
+        if self.policy_update == "trpo":
+            return TrustRegionStep(
+                self.target_kl,  # type: ignore[arg-type]
+                self.cg_max_steps,
+                self.cg_damping,
+                self.line_search_shrinking_factor,
+                self.line_search_max_iter,
+                self.replay_trust_region,
             )
-            on_policy.append(_flat_gradient(objective, actor_params) * weighed)
-            off_policy.append(_flat_gradient(self._off_policy_objective(replay_group, analytic_scale), actor_params) * weighed)
-        if self.nu == "auto":
-            on_segments, off_segments = th.stack(on_policy), th.stack(off_policy)
-            on_dual = off_dual = None
-            if fisher_states is not None:
-                # F^-1 g for every segment, by CG on the Fisher of the trust-region step; the Fisher of a Gaussian
-                # policy is block-diagonal in (mu, log sigma), so F^-1 maps the mean network's coordinates to
-                # themselves and the masked-out log-std stays 0
-                subsets = [states[_evenly_spaced(len(states), AUTO_NU_FISHER_STATES)] for states in fisher_states]
-                product = self._fisher_matrix_product(actor_params, subsets)
-                duals = batched_conjugate_gradient(product, th.cat([on_segments, off_segments]), self.cg_max_steps)
-                on_dual, off_dual = (duals * weighed).split([len(on_segments), len(off_segments)])
-            g_on, g_off, moments = gradient_moments(on_segments, off_segments, on_dual, off_dual)
-            if not np.all(np.isfinite(moments)):
-                # a non-finite gradient (e.g. a diverged policy) would stay in the running average for good
-                warnings.warn(
-                    f"nu='auto': non-finite gradient moments {moments}, nu = 0 for this iteration (the average of the "
-                    "moments is left as it was)",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
-                self.logger.record("train/off_policy_share", 0.0)
-                return 0.0
-            moments = self._nu_moments.update(moments)
-            positive = moments.true_sq > 0 and moments.off_sq > 0
-            cosine = moments.cross / np.sqrt(moments.true_sq * moments.off_sq) if positive else 0.0
-            self.logger.record("train/nu_critic_cosine", cosine)  # estimated cos(E g_off, g*)
-            self.logger.record("train/nu_noise_ratio", moments.trace_on / max(abs(moments.true_sq), 1e-30))
-            # B in standard errors: the critic earns nu > 0 only above AUTO_NU_CONFIDENCE
-            self.logger.record("train/nu_critic_evidence", moments.cross / max(np.sqrt(moments.cross_var), 1e-30))
-            # A, the batch gradient's signal, in standard errors (a diagnostic; the rule takes A as it is)
-            self.logger.record("train/nu_signal_evidence", moments.true_sq / max(np.sqrt(moments.true_sq_var), 1e-30))
-            nu = interpolation_weight(moments, self.nu_horizon, confidence=AUTO_NU_CONFIDENCE)
-        else:
-            (g_on,), (g_off,), nu = on_policy, off_policy, float(self.nu)
-        on_norm, off_norm = (1 - nu) * g_on.norm().item(), nu * g_off.norm().item()
-        self.logger.record("train/off_policy_share", off_norm / (on_norm + off_norm) if on_norm + off_norm > 0 else 0.0)
-        return nu
+        if self.policy_update == "adam":
+            return AdamStep(self.actor_optimizer, self.policy_gradient_steps, self.target_kl)  # type: ignore[arg-type]
+        return PPOStep(
+            self.actor_optimizer,
+            self.policy.optimizer,
+            self.n_epochs,
+            self.batch_size,
+            self.clip_range(self._current_progress_remaining),  # type: ignore[operator]
+            self.ent_coef,
+            self.vf_coef,
+            self.max_grad_norm,  # type: ignore[arg-type]
+            self.target_kl,
+            self.normalize_advantage,
+            self.analytic_scaling == "consistent",
+            self.verbose,
+        )
 
-    def _nu_metric(self) -> str:
-        """:return: the metric of nu="auto" (``nu_metric``, or for ``None`` that of the policy step)"""
-        if self.nu_metric is not None:
-            return self.nu_metric
-        return "fisher" if self.policy_update == "trpo" else "euclidean"
-
-    def _fisher_matrix_product(
-        self, actor_params: list[nn.Parameter], state_sets: list[th.Tensor]
-    ) -> Callable[[th.Tensor], th.Tensor]:
-        """
-        The matrix of the trust-region step for a stack of vectors: V -> V (F + cg_damping I), V of shape (R, P), with F
-        the sum over ``state_sets`` of the Fisher (the KL Hessian at theta_old, the current parameters) on each set:
-        the batch states, and the replay states with ``replay_trust_region``.
-
-        For the diagonal Gaussian policy with a state-independent log-std, F is known in closed form. The step's KL is
-        SB3's ``kl_divergence(...).mean()``, the mean over states and action dimensions (d of them, as in
-        sb3-contrib's TRPO), so F is E_s[J(s)^T diag(sigma^-2) J(s)] / d on the mean network's parameters (J the
-        Jacobian of mu(s)), 2 I / d on the log-std, and 0 between the two. So the R products are one batched
-        Jacobian-vector product (forward mode) and one batched vector-Jacobian product per set of states. The
-        double-backward product of :meth:`hessian_vector_product` (which the step itself uses), batched through
-        ``autograd.grad(is_grads_batched=True)``, took 1.8 times as long (16 vectors, 6144 Walker2d states).
-        """
-        mean_network = _MeanActions(self.policy)
-        names = [name for name, _ in self.policy.actor_named_parameters()]
-        is_mean = [param is not self.policy.log_std for param in actor_params]
-        mean_params = tuple(param.detach() for param, keep in zip(actor_params, is_mean, strict=True) if keep)
-        mean_names = [f"policy.{name}" for name, keep in zip(names, is_mean, strict=True) if keep]
-        sizes = [param.numel() for param in actor_params]
-        inverse_variance = th.exp(-2 * self.policy.log_std.detach())
-        action_dim = self.policy.log_std.numel()
-
-        def mean_actions_on(states: th.Tensor) -> Callable[..., th.Tensor]:
-            def mean_actions(*params: th.Tensor) -> th.Tensor:
-                return th.func.functional_call(mean_network, dict(zip(mean_names, params, strict=True)), (states,))
-
-            return mean_actions
-
-        # per set of states: mu(s; params), and its vector-Jacobian product (one forward pass, shared by every product)
-        mean_functions = [mean_actions_on(states) for states in state_sets]
-        vector_jacobians = [th.func.vjp(function, *mean_params)[1] for function in mean_functions]
-
-        def product(vectors: th.Tensor) -> th.Tensor:
-            pieces = vectors.split(sizes, dim=1)
-            tangents = tuple(
-                piece.reshape(len(vectors), *param.shape)
-                for piece, param, keep in zip(pieces, actor_params, is_mean, strict=True)
-                if keep
-            )
-            mean_product = [th.zeros_like(tangent) for tangent in tangents]
-            for states, mean_actions, vector_jacobian in zip(state_sets, mean_functions, vector_jacobians, strict=True):
-                jacobian_vectors = th.func.vmap(
-                    lambda *tangent, mean_actions=mean_actions: th.func.jvp(mean_actions, mean_params, tangent)[1]
-                )(*tangents)  # (R, N, A)
-                weighted = jacobian_vectors * inverse_variance / (len(states) * action_dim)
-                for total, term in zip(mean_product, th.func.vmap(vector_jacobian)(weighted), strict=True):
-                    total += term
-            mean_terms = iter(mean_product)
-            columns = [
-                next(mean_terms).reshape(len(vectors), -1) if keep else 2.0 * len(state_sets) / action_dim * piece
-                for piece, keep in zip(pieces, is_mean, strict=True)
-            ]
-            return th.cat(columns, dim=1) + self.cg_damping * vectors
-
-        return product
-
-    def _trpo_step(
-        self,
-        actor_params: list[nn.Parameter],
-        surrogate: Callable[[], tuple[th.Tensor, Distribution]],
-        old_distribution: Distribution,
-        replay: tuple[th.Tensor, Distribution] | None = None,
-    ) -> tuple[bool, float]:
-        """
-        Natural gradient step: CG on the Fisher (KL Hessian), step to the KL bound, backtracking line search on the
-        full surrogate (Q term included) under the KL bound.
-
-        :param replay: (replay states, the old policy's distribution on them) for ``replay_trust_region``: the KL on
-            the replay states is then bounded by ``target_kl`` too. The direction solves (F_batch + F_replay) d = g,
-            the step is scaled so that the larger of the two quadratic KL models meets ``target_kl``, and the line
-            search requires both KLs within it.
-        :return: line-search success, KL of the accepted step (on the batch states)
-        """
-        objective, distribution = surrogate()
-        kl_div = kl_divergence(distribution, old_distribution).mean()
-        policy_gradient = flat_grad(objective, actor_params, retain_graph=True)
-        _check_finite(policy_gradient.detach().cpu().numpy(), "policy gradient", self.num_timesteps)
-        grad_kl = flat_grad(kl_div, actor_params, create_graph=True, retain_graph=True)
-
-        products = [partial(self.hessian_vector_product, actor_params, grad_kl)]
-        if replay is not None:
-            replay_observations, old_replay_distribution = replay
-            replay_kl = kl_divergence(self.policy.get_distribution(replay_observations), old_replay_distribution).mean()
-            grad_replay_kl = flat_grad(replay_kl, actor_params, create_graph=True, retain_graph=True)
-            products.append(partial(self.hessian_vector_product, actor_params, grad_replay_kl))
-
-        def fisher_product(vector: th.Tensor) -> th.Tensor:
-            # the sum of the Fishers, damped once
-            extra = sum(product(vector) - self.cg_damping * vector for product in products[1:])
-            return products[0](vector) + extra
-
-        search_direction = conjugate_gradient_solver(fisher_product, policy_gradient, max_iter=self.cg_max_steps)
-        curvature = max(float(search_direction @ product(search_direction, retain_graph=False)) for product in products)
-        if not (np.isfinite(curvature) and curvature > 0):
-            return False, 0.0
-        max_step = np.sqrt(2 * self.target_kl / curvature)
-        original_params = th.nn.utils.parameters_to_vector(actor_params).detach().clone()
-        old_objective = objective.item()
-        with th.no_grad():
-            step_fraction = 1.0
-            for _ in range(self.line_search_max_iter):
-                copy_flat_into(actor_params, original_params + step_fraction * max_step * search_direction)
-                new_objective, new_distribution = surrogate()
-                new_kl = kl_divergence(new_distribution, old_distribution).mean().item()
-                bound_kl = new_kl
-                if replay is not None:
-                    new_replay_distribution = self.policy.get_distribution(replay[0])
-                    bound_kl = max(new_kl, kl_divergence(new_replay_distribution, replay[1]).mean().item())
-                if bound_kl <= self.target_kl and new_objective.item() > old_objective:
-                    return True, new_kl
-                step_fraction *= self.line_search_shrinking_factor
-            copy_flat_into(actor_params, original_params)
-        return False, 0.0
-
-    def hessian_vector_product(
-        self, params: list[nn.Parameter], grad_kl: th.Tensor, vector: th.Tensor, retain_graph: bool = True
-    ) -> th.Tensor:
-        """
-        The product of the Fisher information matrix (the Hessian of the KL divergence at theta_old) with a vector,
-        plus ``cg_damping * vector``: the matrix that conjugate gradient inverts in the trust-region step
-        (as in sb3-contrib's TRPO).
-
-        :param params: the parameters the Hessian is taken with respect to (the actor's)
-        :param grad_kl: flat gradient of the KL divergence between the old and the current policy, computed with
-            ``create_graph=True``
-        :param vector: the vector to multiply, flat, of the size of ``params``
-        :param retain_graph: keep the graph of ``grad_kl`` for further products
-        :return: (F + cg_damping I) vector, flat
-        """
-        jacobian_vector_product = (grad_kl * vector).sum()
-        return flat_grad(jacobian_vector_product, params, retain_graph=retain_graph) + self.cg_damping * vector
-
-    def _adam_step(
-        self,
-        actor_params: list[nn.Parameter],
-        surrogate: Callable[[], tuple[th.Tensor, Distribution]],
-        old_distribution: Distribution,
-        observations: th.Tensor,
-    ) -> float:
-        """
-        ``policy_gradient_steps`` Adam steps on the surrogate, stopping early beyond ``target_kl``. A non-finite
-        gradient at any step undoes the earlier steps (actor and optimizer state) before it raises.
-
-        :return: KL
-        """
-        kl_div = 0.0
-        params_before = th.nn.utils.parameters_to_vector(actor_params).detach().clone()
-        optimizer_state_before = copy.deepcopy(self.actor_optimizer.state_dict())
-        for _ in range(self.policy_gradient_steps):
-            objective, _ = surrogate()
-            gradients = th.autograd.grad(-objective, actor_params)
-            flat_gradient = th.cat([g.flatten() for g in gradients])
-            if not bool(th.isfinite(flat_gradient).all()):
-                copy_flat_into(actor_params, params_before)
-                self.actor_optimizer.load_state_dict(optimizer_state_before)
-            _check_finite(flat_gradient.cpu().numpy(), "policy gradient", self.num_timesteps)
-            for param, gradient in zip(actor_params, gradients, strict=True):
-                param.grad = gradient
-            self.actor_optimizer.step()
-            with th.no_grad():
-                kl_div = kl_divergence(self.policy.get_distribution(observations), old_distribution).mean().item()
-            if kl_div > self.target_kl:
-                break
-        return kl_div
-
-    def _time_ordered(self) -> RolloutBufferSamples:
-        """
-        The whole batch in the rollout buffer's env-major order (after ``get()``), in which contiguous slices are time
-        segments of one env: the segments of nu="auto" and the folds of eta_mode="optimal".
-        """
-        return self.rollout_buffer._get_samples(np.arange(self.rollout_buffer.buffer_size * self.n_envs))
-
-    def _ppo_step(
-        self,
-        actor_params: list[nn.Parameter],
-        rollout_data: RolloutBufferSamples,
-        eta: th.Tensor,
-        taylor_advantages: th.Tensor,
-        nu: float,
-        replay_observations: th.Tensor | None,
-        old_distribution: Distribution,
-    ) -> float:
-        """
-        PPO's update (SB3's ``PPO.train``) with Q-Prop's estimator: ``n_epochs`` over shuffled minibatches of
-        ``batch_size``, each minimising
-
-            -[mean(min(ratio l, clip(ratio) l)) + c mean(eta Q_w(s, mu_theta(s)))] - ent_coef H + vf_coef MSE(V_phi, R)
-
-        (with nu != 0 the on-policy part weighed by 1 - nu and nu c mean_replay[Q_w(s, mu_theta(s))] added, on the
-        minibatch's share of the replay states), gradient norm clipped to ``max_grad_norm`` over actor and V_phi.
-        l = A_hat - eta A_bar, eta and A_bar come from this iteration's critic, computed once for the batch; l is
-        standardised per minibatch, as SB3's PPO standardises the advantage, and c is then the same 1 / std, so the
-        first minibatch's gradient (ratio 1) is Q-Prop's estimator on it, times c. Across epochs only the ratio
-        changes. The clipping bounds the likelihood-ratio term only: the analytic (and off-policy) term keeps pulling
-        mu_theta along grad_a Q_w in every epoch, unclipped, and only ``target_kl``'s early stop (1.5 ``target_kl``
-        of approximate KL, as SB3's) or the number of epochs bounds how far it moves the policy.
-
-        :return: the KL divergence between the old and the new policy on the batch
-        """
-        value_params = self.policy.value_parameters()
-        params = actor_params + value_params
-        optimizers = [self.actor_optimizer, self.policy.optimizer]
-        clip_range = self.clip_range(self._current_progress_remaining)  # type: ignore[operator]
-        consistent = self.analytic_scaling == "consistent"
-        n_samples = len(rollout_data.advantages)
-        n_minibatches = -(-n_samples // self.batch_size)
-        replay_groups = replay_observations.tensor_split(n_minibatches) if replay_observations is not None else None
-        losses: dict[str, list[float]] = {"pg": [], "value": [], "entropy": [], "clip": [], "kl": []}
-        continue_training = True
-        for _ in range(self.n_epochs):
-            losses["kl"] = []
-            indices = th.as_tensor(np.random.permutation(n_samples), device=eta.device)
-            for group, minibatch in enumerate(indices.split(self.batch_size)):
-                observations, actions = rollout_data.observations[minibatch], rollout_data.actions[minibatch]
-                old_log_prob = rollout_data.old_log_prob[minibatch]
-                normalize = self.normalize_advantage and len(minibatch) > 1
-                signal, scale = learning_signal(
-                    rollout_data.advantages[minibatch], taylor_advantages[minibatch], eta[minibatch], normalize, consistent
-                )
-                replay_group = replay_groups[group] if replay_groups is not None else None
-                objective, distribution = self._surrogate(
-                    observations, actions, old_log_prob, signal, eta[minibatch], scale, nu, replay_group, clip_range
-                )
-                log_ratio = distribution.log_prob(actions) - old_log_prob
-                value_loss = F.mse_loss(rollout_data.returns[minibatch], self.policy.predict_values(observations).flatten())
-                entropy_loss = -distribution.entropy().mean()  # type: ignore[union-attr]
-                loss = -objective + self.ent_coef * entropy_loss + self.vf_coef * value_loss
-                with th.no_grad():
-                    # http://joschu.net/blog/kl-approx.html, as SB3's PPO
-                    approx_kl = ((th.exp(log_ratio) - 1) - log_ratio).mean().item()
-                losses["kl"].append(approx_kl)
-                if self.target_kl is not None and approx_kl > 1.5 * self.target_kl:
-                    continue_training = False
-                    if self.verbose >= 1:
-                        print(f"Early stopping at step {self._n_updates} due to reaching max kl: {approx_kl:.2f}")
-                    break
-                gradients = th.autograd.grad(loss, params)
-                _check_finite(th.cat([g.flatten() for g in gradients]).cpu().numpy(), "PPO gradient", self.num_timesteps)
-                for param, gradient in zip(params, gradients, strict=True):
-                    param.grad = gradient
-                th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
-                for optimizer in optimizers:
-                    optimizer.step()
-                    optimizer.zero_grad(set_to_none=True)
-                losses["pg"].append(-objective.item())
-                losses["value"].append(value_loss.item())
-                losses["entropy"].append(entropy_loss.item())
-                losses["clip"].append(th.mean((th.abs(th.exp(log_ratio.detach()) - 1) > clip_range).float()).item())
-            if not continue_training:
-                break
-        self.logger.record("train/policy_gradient_loss", float(np.mean(losses["pg"])) if losses["pg"] else 0.0)
-        self.logger.record("train/value_loss", float(np.mean(losses["value"])) if losses["value"] else 0.0)
-        self.logger.record("train/entropy_loss", float(np.mean(losses["entropy"])) if losses["entropy"] else 0.0)
-        self.logger.record("train/clip_fraction", float(np.mean(losses["clip"])) if losses["clip"] else 0.0)
-        self.logger.record("train/approx_kl", float(np.mean(losses["kl"])))
-        self.logger.record("train/clip_range", clip_range)
-        with th.no_grad():
-            return kl_divergence(self.policy.get_distribution(rollout_data.observations), old_distribution).mean().item()
-
-    def _use_control_variate(self) -> bool:
-        return self.eta_mode != "none" and self._n_qf_updates > 0
+    def _fit_value_function(self) -> list[float]:
+        """V_phi on the batch's returns (as sb3-contrib TRPO), ``n_value_updates`` epochs; :return: the minibatch losses"""
+        value_losses = []
+        for _ in range(self.n_value_updates):
+            for batch in self.rollout_buffer.get(self.batch_size):
+                value_loss = F.mse_loss(batch.returns, self.policy.predict_values(batch.observations).flatten())
+                self.policy.optimizer.zero_grad()
+                value_loss.backward()
+                self.policy.optimizer.step()
+                value_losses.append(value_loss.item())
+        return value_losses
 
     def train(self) -> None:
         """
-        One Q-Prop iteration on the collected batch: critic, control variate, policy step, value function.
+        One Q-Prop iteration on the collected batch (Algorithm 1): critic, control variate, policy step, value function.
 
         The critic and policy steps see the policy in eval mode, the mode it acted in (``collect_rollouts``): with
         dropout or batch norm in the actor, mu(s') of the TD target, A_bar and the surrogate are then deterministic
@@ -1218,87 +779,59 @@ class QProp(OnPolicyAlgorithm):
         this batch was collected, then adds the batch to the replay buffer; the next round starts right after the
         policy step, on the buffer with this batch and with the updated actor.
         """
-        self.policy.set_training_mode(False)
-        ppo = self.policy_update == "ppo"
-        self._update_learning_rate([self.policy.optimizer, self.actor_optimizer] if ppo else self.policy.optimizer)
         assert self.replay_buffer is not None
+        self.policy.set_training_mode(False)
+        policy_step = self._policy_step()
+        self._update_learning_rate([self.policy.optimizer, *policy_step.scheduled_optimizers])
 
-        # 1. Critic first, so that A_bar and the analytic term come from the same Q_w (README, "What differs...", item 1).
-        qf_steps = round(self.qf_updates_ratio * self.n_steps * self.n_envs)
-        staged = self._staged_transitions  # async_critic inside learn(): the critic trains in its own process
-        if staged is not None:
-            self._finish_critic_round(log=True)  # the round on the buffer up to the previous batch
-            staged.flush(self.replay_buffer)
-        critic_due = qf_steps > 0 and self.replay_buffer.size() * self.n_envs >= max(self.learning_starts, self.qf_batch_size)
-        if critic_due and staged is None:
-            qf_loss, q_mean = self._train_critic(qf_steps)
-            self.logger.record("train/qf_loss", qf_loss)
-            self.logger.record("train/q_mean", q_mean)
+        # 1. The critic first, so that A_bar and the analytic term come from the same Q_w (docs: "What differs...").
+        report = self._critic_runner.before_policy_step(self.replay_buffer, self._critic_round)
+        self._record_critic_round(report, log=True)
 
-        # 2. Policy step on the full batch.
-        rollout_data = next(self.rollout_buffer.get(batch_size=None))
-        eta_mode = self.eta_mode if self._use_control_variate() else "none"
-        if (self.nu == "auto" and self._n_qf_updates > 0) or eta_mode == "optimal":
-            rollout_data = self._time_ordered()
-        observations, actions = rollout_data.observations, rollout_data.actions
-        advantages = rollout_data.advantages
-        eta, signal, scale, taylor_adv = self._policy_batch(observations, actions, advantages, eta_mode)
-        actor_params = [param for _, param in self.policy.actor_named_parameters()]
-        # the off-policy term (Eq. 17) once the critic is trained; nu = 0 draws nothing from the replay buffer
-        nu, replay_observations = 0.0, None
-        if self.nu != 0 and self._n_qf_updates > 0:
-            # states of the batches before this one (None while the buffer holds this batch only)
-            replay_observations = self._replay_observations(exclude_rows=self.n_steps)
-        if replay_observations is not None:
-            fisher_states = None  # nu_metric="fisher" (TRPO only): the states whose KL the step bounds
-            if self._nu_metric() == "fisher":
-                fisher_states = [observations] + ([replay_observations] if self.replay_trust_region else [])
-            nu = self._interpolation_weight(rollout_data, signal, eta, scale, replay_observations, actor_params, fisher_states)
-        self._last_nu = nu
-        surrogate = partial(
-            self._surrogate, observations, actions, rollout_data.old_log_prob, signal, eta, scale, nu, replay_observations
-        )
+        # 2. The control variate on the batch, and nu.
+        eta_mode = self.eta_mode if self._n_qf_updates > 0 else "none"  # off until the critic has trained
+        batch, surrogate = self._surrogate(eta_mode)
+
+        # 3. The policy step on the surrogate.
+        replay_observations = surrogate.replay_observations
         with th.no_grad():
-            old_distribution = copy.copy(self.policy.get_distribution(observations))
+            old_distribution = copy.copy(self.policy.get_distribution(batch.observations))
             old_replay_distribution = None
             if replay_observations is not None:
                 old_replay_distribution = copy.copy(self.policy.get_distribution(replay_observations))
-        if self.policy_update == "trpo":
-            replay = None
-            if self.replay_trust_region and replay_observations is not None:
-                replay = (replay_observations, old_replay_distribution)
-            success, kl_div = self._trpo_step(actor_params, surrogate, old_distribution, replay)
-            self.logger.record("train/is_line_search_success", float(success))
-        elif self.policy_update == "adam":
-            kl_div = self._adam_step(actor_params, surrogate, old_distribution, observations)
-        else:  # PPO's epochs, V_phi in the same loss
-            kl_div = self._ppo_step(actor_params, rollout_data, eta, taylor_adv, nu, replay_observations, old_distribution)
-        self.logger.record("train/nu", nu)
+        actor_params = [param for _, param in self.policy.actor_named_parameters()]
+        problem = PolicyStepProblem(
+            self.policy, actor_params, batch, surrogate, old_distribution, old_replay_distribution, self.num_timesteps
+        )
+        kl_div = policy_step(problem, self.logger)
+        kl_replay = None
         if old_replay_distribution is not None:
             with th.no_grad():
-                new_replay_distribution = self.policy.get_distribution(replay_observations)
+                new_replay_distribution = self.policy.get_distribution(replay_observations)  # type: ignore[arg-type]
                 kl_replay = kl_divergence(new_replay_distribution, old_replay_distribution).mean().item()
-            self.logger.record("train/kl_divergence_replay", kl_replay)
-        if critic_due and staged is not None:
-            # the next round (buffer with this batch, actor after this step) runs while the next batch is collected
-            self._start_critic_round(qf_steps)
+        self._critic_runner.after_policy_step(self._critic_round)  # a round in the critic process starts here
 
-        # 3. Value function V_phi on the batch's returns (as sb3-contrib TRPO), in train mode; with PPO, in its loss.
+        # 4. The value function V_phi, in train mode (PPO's step has fitted it in its loss).
         self.policy.set_training_mode(True)
-        value_losses = []
-        for _ in range(0 if ppo else self.n_value_updates):
-            for batch in self.rollout_buffer.get(self.batch_size):
-                value_loss = F.mse_loss(batch.returns, self.policy.predict_values(batch.observations).flatten())
-                self.policy.optimizer.zero_grad()
-                value_loss.backward()
-                self.policy.optimizer.step()
-                value_losses.append(value_loss.item())
-        if staged is not None and self.num_timesteps >= self._total_timesteps:
-            self._finish_critic_round(log=False)  # the last iteration of learn(): its round ends before learn() returns
+        value_losses = None if policy_step.fits_value_function else self._fit_value_function()
+        if self.num_timesteps >= self._total_timesteps:
+            self._record_critic_round(self._critic_runner.finish(), log=False)  # learn()'s last round ends before it returns
 
         self._n_updates += 1
-        stats = control_variate_stats(advantages, taylor_adv, eta)
+        self._log_iteration(batch, eta_mode, kl_div, kl_replay, value_losses)
+
+    def _log_iteration(
+        self,
+        batch: PolicyBatch,
+        eta_mode: str,
+        kl_div: float,
+        kl_replay: float | None,
+        value_losses: list[float] | None,
+    ) -> None:
+        """Record the iteration's diagnostics: the control variate's (Eq. 11), nu's, the step's KLs, V_phi's."""
+        stats = control_variate_stats(batch.advantages, batch.taylor_advantages, batch.eta)
         if eta_mode == "optimal":
+            eta = batch.eta
             folds = fold_index(len(eta), OPTIMAL_ETA_FOLDS, eta.device)
             per_fold = eta.new_zeros(OPTIMAL_ETA_FOLDS).index_add(0, folds, eta) / th.bincount(folds)
             self.logger.record("train/eta_optimal_mean", per_fold.mean().item())
@@ -1306,8 +839,11 @@ class QProp(OnPolicyAlgorithm):
         self.logger.record("train/eta_active_fraction", stats.active_fraction)
         self.logger.record("train/corr_adv_taylor", stats.correlation)
         self.logger.record("train/cv_variance_ratio", stats.variance_ratio)
+        self.logger.record("train/nu", self._last_nu)
+        if kl_replay is not None:
+            self.logger.record("train/kl_divergence_replay", kl_replay)
         self.logger.record("train/kl_divergence", kl_div)
-        if not ppo:
+        if value_losses is not None:
             self.logger.record("train/value_loss", float(np.mean(value_losses)) if value_losses else 0.0)
         self.logger.record(
             "train/explained_variance",
@@ -1316,6 +852,8 @@ class QProp(OnPolicyAlgorithm):
         self.logger.record("train/std", th.exp(self.policy.log_std).mean().item())
         self.logger.record("train/n_qf_updates", self._n_qf_updates, exclude="tensorboard")
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+
+    # ------------------------------------------------------------------ the estimator alone, for measurements
 
     def estimate_policy_gradient(
         self, eta_mode: str | None = None, new_batch: bool = True, nu: float | None = None
@@ -1344,7 +882,7 @@ class QProp(OnPolicyAlgorithm):
             raise ValueError(f"Unknown eta_mode {eta_mode!r}, expected one of {ETA_MODES}")
         if nu is None:
             nu = self._last_nu if self.nu == "auto" else float(self.nu)
-        if not _is_weight(nu):
+        if not is_weight(nu):
             raise ValueError(f"nu must be a float in [0, 1], got {nu!r}")
         if nu > 0 and (self.replay_buffer is None or self.replay_buffer.size() == 0):
             raise ValueError("nu > 0 needs replay states: train the model first (or load a replay buffer)")
@@ -1390,28 +928,25 @@ class QProp(OnPolicyAlgorithm):
         rollout_data = next(self.rollout_buffer.get(batch_size=None))
         if eta_mode == "optimal":
             rollout_data = self._time_ordered()
-        eta, signal, scale, _ = self._policy_batch(
-            rollout_data.observations, rollout_data.actions, rollout_data.advantages, eta_mode
-        )
-        named_params = self.policy.actor_named_parameters()
-        objective, _ = self._surrogate(
-            rollout_data.observations,
-            rollout_data.actions,
-            rollout_data.old_log_prob,
-            signal,
-            eta,
-            scale,
+        surrogate = Surrogate.of_batch(
+            self.policy,
+            self._policy_batch(rollout_data, eta_mode),
+            self.normalize_advantage,
+            self.analytic_scaling == "consistent",
             nu,
             replay_observations,
+            self.interpolate_log_std,
         )
-        gradients = _gradients(objective, [param for _, param in named_params])
-        return {name: gradient.detach() for (name, _), gradient in zip(named_params, gradients, strict=True)}
+        objective, _ = surrogate()
+        named_params = self.policy.actor_named_parameters()
+        grads = gradients(objective, [param for _, param in named_params])
+        return {name: gradient.detach() for (name, _), gradient in zip(named_params, grads, strict=True)}
 
     def _excluded_save_params(self) -> list[str]:
         # whether the fused critic works is a property of the torch that runs the model, not of the model
         excluded = ["qf_optimizer", "actor_optimizer", "_fused_critic_works", "_estimate_replay_observations"]
-        # async_critic's process, held-back transitions and timings belong to a learn() call, not to the model
-        excluded += ["_critic_process", "_staged_transitions", "_async_critic_stats"]
+        # where the critic trains and the timings of its process belong to a learn() call, not to the model
+        excluded += ["_critic_runner", "_async_critic_stats"]
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -1460,61 +995,17 @@ class QProp(OnPolicyAlgorithm):
         except ValueError:
             self.replay_buffer = replay_buffer
             raise
-        self._staged_transitions = StagedTransitions()
+        self._critic_runner = AsynchronousCritic(self.async_critic_start_method)
         try:
             return learn()
         finally:
-            staged, self._staged_transitions = self._staged_transitions, None
-            try:
-                self._close_critic_process()
-            finally:  # also after a second KeyboardInterrupt during the stop: the process's round is never adopted
-                if self.replay_buffer is not None:
-                    staged.flush(self.replay_buffer)  # a batch cut short (a callback stopped learn(), an error)
+            runner, self._critic_runner = self._critic_runner, SynchronousCritic()
+            runner.close(self.replay_buffer)  # a batch cut short (a callback stopped learn(), an error) joins the buffer
 
 
 def _new_async_critic_stats() -> dict[str, Any]:
     """:return: the timings of async_critic's rounds: rounds, seconds waited for them, their seconds, process start-up"""
     return {"rounds": 0, "wait_seconds": 0.0, "round_seconds": 0.0, "startup_seconds": None}
-
-
-def _gradients(output: th.Tensor, params: list[nn.Parameter]) -> list[th.Tensor]:
-    """:return: d output / d param for each of ``params``, zeros for the parameters ``output`` does not use"""
-    gradients = th.autograd.grad(output, params, allow_unused=True)
-    return [th.zeros_like(param) if gradient is None else gradient for param, gradient in zip(params, gradients, strict=True)]
-
-
-def _flat_gradient(output: th.Tensor, params: list[nn.Parameter]) -> th.Tensor:
-    """:return: :func:`_gradients` as one flat vector"""
-    return th.cat([gradient.flatten() for gradient in _gradients(output, params)])
-
-
-def _evenly_spaced(length: int, count: int) -> th.Tensor:
-    """:return: ``min(length, count)`` evenly spaced indices into ``range(length)``"""
-    return th.linspace(0, length - 1, min(length, count)).round().long()
-
-
-def _is_weight(value: Any) -> bool:
-    """:return: whether ``value`` is a number in [0, 1] (not a bool; NaN is not)"""
-    return not isinstance(value, bool) and isinstance(value, (int, float)) and 0 <= value <= 1
-
-
-def _is_number(value: Any) -> bool:
-    """:return: whether ``value`` is a real number (not a bool)"""
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-
-
-def _is_count(value: Any) -> bool:
-    """:return: whether ``value`` is an integer >= 1 (not a bool)"""
-    return not isinstance(value, bool) and isinstance(value, (int, np.integer)) and value >= 1
-
-
-def _check_finite(values: np.ndarray, what: str, num_timesteps: int) -> None:
-    if not np.all(np.isfinite(values)):
-        raise ValueError(
-            f"QProp: non-finite {what} (NaN or inf) at timestep {num_timesteps}. "
-            "The update was stopped before any parameter was changed by it; check the environment "
-            "(or wrap it in VecCheckNan to find the source)."
-        )
 
 
 def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
@@ -1525,14 +1016,3 @@ def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -
         )
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(f"QProp supports Box observation spaces only, got {observation_space}")
-
-
-class _MeanActions(nn.Module):
-    """mu_theta(s) of a policy as a module's forward pass, for ``torch.func.functional_call``"""
-
-    def __init__(self, policy: QPropPolicy):
-        super().__init__()
-        self.policy = policy
-
-    def forward(self, observations: th.Tensor) -> th.Tensor:
-        return self.policy.mean_actions(observations)
