@@ -68,9 +68,9 @@ def gaussian_fisher_product(
     SB3's ``kl_divergence(...).mean()``, the mean over states and action dimensions (d of them, as in sb3-contrib's
     TRPO), so F is E_s[J(s)^T diag(sigma^-2) J(s)] / d on the mean network's parameters (J the Jacobian of mu(s)),
     2 I / d on the log-std, and 0 between the two. So the R products are one batched Jacobian-vector product (forward
-    mode) and one batched vector-Jacobian product per set of states. The double-backward product of
-    :func:`hessian_vector_product`, batched through ``autograd.grad(is_grads_batched=True)``, took 1.8 times as long
-    (16 vectors, 6144 Walker2d states).
+    mode) and one batched vector-Jacobian product per set of states, faster than the double-backward product of
+    :func:`hessian_vector_product` batched through ``autograd.grad(is_grads_batched=True)``
+    (docs/benchmarks/auto_nu.md).
 
     :param policy: the policy (its ``mean_actions`` and ``log_std``)
     :param named_params: the policy's parameters that the step moves, with their names in ``policy.named_parameters()``

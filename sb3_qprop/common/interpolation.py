@@ -26,21 +26,20 @@ with g* (B = 0) and nu -> 1 for an exact critic when g_on is noise (A << tr S / 
 
 The critic's evidence. Where g_on is mostly noise, the estimate A is about 0 and the rule's only evidence for the
 critic is B, itself an inner product with that noise: a B that is positive by chance made the plain rule trust
-the critic (nu -> 1, measured on HalfCheetah, where the estimated tr S / |g*|^2 was 20 to 100). So a positive B is
+the critic wholesale (nu -> 1, docs/benchmarks/auto_nu.md). So a positive B is
 shrunk by its noise, B max(0, 1 - z^2 se(B)^2 / B^2) (a positive-part James-Stein factor): it counts as 0 below z
 standard errors and nearly in full far above them. se(B)^2 is estimated from the same segments
 (:attr:`GradientMoments.cross_var`) and averaged across iterations as the variance of a weighted mean. (A plain
-lower bound B - z se(B) was tried first: with C kept, it made even a critic 4 to 10 standard errors strong look
-misaligned, and nu fell from 1 to 0.03 on the test bandit.) Cauchy-Schwarz (B^2 <= A C) then floors A at B^2 / C,
+lower bound B - z se(B), with C kept, makes even a critic many standard errors strong look misaligned.)
+Cauchy-Schwarz (B^2 <= A C) then floors A at B^2 / C,
 so a significant B is not paired with an A that says g* = 0.
 
 The metric. A trust-region step does not follow g(nu) but the natural gradient F^-1 g(nu), scaled to the KL bound,
 and it improves the surrogate by <g*, F^-1 g(nu)> / |g(nu)|_F^-1 per unit of sqrt(2 KL). So for such a step the cosine
 that matters is the one in the inner product <a, b> = a^T F^-1 b, and all of A, B, C, tr S and tr S_off can be
 taken in it (:func:`gradient_moments` with ``on_dual`` and ``off_dual``, the segments mapped by F^-1 with
-:func:`batched_conjugate_gradient`). It matters in practice: on Walker2d-v5 the Euclidean cosine of the critic's
-gradient with g* was estimated at 0.2 to 0.6, the Fisher one at 0.1 to 0.2, and trusting the critic by the
-Euclidean one cost half the learning curve (docs/benchmarks/auto_nu.md). A, the batch gradient's signal, is also
+:func:`batched_conjugate_gradient`). The two cosines can differ several-fold, and what each gives is measured in
+docs/benchmarks/auto_nu.md. A, the batch gradient's signal, is also
 given a standard error (:attr:`GradientMoments.true_sq_var`, a jackknife over the segments), as a diagnostic.
 F^-1 is applied by CG truncated at the step's own ``cg_max_steps``, as the step applies it: so the inner product
 is that of the directions the step actually takes, not an exact a^T F^-1 b (a truncated solve depends on b

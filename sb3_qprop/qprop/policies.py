@@ -126,7 +126,7 @@ class QPropPolicy(ActorCriticPolicy):
         SB3's ``ActorCriticPolicy.forward`` (actions, values, log-probabilities; what ``collect_rollouts`` calls at every
         step), with the diagonal Gaussian computed in place: the same operations as ``torch.distributions.Normal``'s
         ``rsample`` and ``log_prob`` on the same random numbers, so the same results bit for bit, without building a
-        ``Normal`` object and checking its arguments, which took about a third of the call's time at batch size 1 or 2
+        ``Normal`` object and checking its arguments, a large share of the call's time at batch size 1 or 2
         (``tests/test_policies.py`` checks the equality; docs/benchmarks/speed.md measures the time).
 
         Other action distributions (gSDE) go through SB3's ``forward``, and so do a non-finite mean and a NaN or zero

@@ -69,40 +69,28 @@ class QProp(OnPolicyAlgorithm):
 
     One iteration (Algorithm 1): collect ``n_steps * n_envs`` on-policy steps, add them to the replay buffer,
     take ``round(qf_updates_ratio * n_steps * n_envs)`` critic steps (Eq. 13), compute A_bar and eta with that
-    same critic, take a trust-region or Adam step on the surrogate, then fit V_phi.
-
-    The GAE advantages use the value function from before this iteration's fit, as SB3's TRPO and PPO do
-    (fitting V_phi on the batch first would make the baseline depend on the batch's actions).
-
-    A features extractor shared by the actor and V_phi belongs to the actor, as in sb3-contrib's TRPO: the policy
-    step moves it under the KL bound and the value fit does not. The critic and policy steps run the policy in eval
-    mode (no dropout, batch norm on its running statistics), the value fit in train mode (see docs/qprop.md).
-
-    Defaults follow the paper (Appendix D) and, where it is silent, the rllab code it ran
-    (``ConjugateGradientOptimizer``: 10 CG iterations, damping 1e-5, backtracking 0.8 for 15 steps).
+    same critic, take a trust-region, Adam or PPO step on the surrogate, then fit V_phi. The GAE advantages use the
+    value function from before this iteration's fit, as SB3's TRPO and PPO do. Defaults follow the paper (Appendix D)
+    and, where it is silent, the rllab code it ran (10 CG iterations, damping 1e-5, backtracking 0.8 for 15 steps).
+    The documentation (docs/qprop.md) explains each option at length.
 
     :param policy: The policy model to use (``MlpPolicy``)
     :param env: The environment to learn from (if registered in Gym, can be str). Box action spaces only.
     :param learning_rate: Learning rate of the value function V_phi (Adam); can be a schedule
     :param n_steps: Steps per environment per iteration (batch size = ``n_steps * n_envs``; paper: 1000, 5000, 25000)
-    :param batch_size: Minibatch size of the value function fit
+    :param batch_size: Minibatch size of the value function fit (and of PPO's epochs)
     :param n_value_updates: Epochs of value function fitting per iteration (``n_critic_updates`` in sb3-contrib TRPO)
     :param gamma: Discount factor
     :param gae_lambda: GAE lambda (paper: 0.97)
-    :param eta_mode: Control variate variant: ``"conservative"`` (eta = 1[A_hat A_bar > 0], the paper's
-        recommended variant), ``"aggressive"`` (eta = sign(A_hat A_bar)), ``"standard"`` (eta = 1, unbiased for
-        any critic), ``"optimal"`` (one variance-optimal eta* = Cov(A_hat, A_bar) / Var(A_bar) in [0, 1] per fold of
-        the batch, cross-fitted: each fold's from the other folds, so unbiased for any critic; about 0 for a critic
-        that does not help, about 1 for an exact one) or ``"none"`` (no control variate: TRPO-GAE / VPG-GAE through
-        the same code, for ablations). The adaptive variants choose eta from a single-sample covariance that depends
-        on the action, so they are not exactly unbiased.
-    :param policy_update: ``"trpo"`` (natural gradient by conjugate gradient, step to the KL bound, backtracking line
-        search on the full surrogate), ``"adam"`` (``policy_gradient_steps`` Adam steps on the same surrogate) or
-        ``"ppo"`` (PPO's clipped surrogate on the learning signal l = A_hat - eta A_bar plus the analytic term, over
-        ``n_epochs`` of minibatches of ``batch_size``, in one loss with V_phi's as SB3's PPO, at ``learning_rate``)
-    :param target_kl: KL bound of the trust region (paper: 0.01); for ``"adam"``, further steps stop once it is
-        exceeded; for ``"ppo"``, the epochs stop once the approximate KL exceeds 1.5 ``target_kl``, as in SB3's PPO
-        (``None``: no early stop, ``"ppo"`` only)
+    :param eta_mode: The control variate: ``"conservative"`` (eta = 1[A_hat A_bar > 0], the paper's), ``"aggressive"``
+        (sign(A_hat A_bar)), ``"standard"`` (1), ``"optimal"`` (a variance-optimal eta* in [0, 1], cross-fitted over
+        folds of the batch, unbiased for any critic) or ``"none"`` (TRPO-GAE / VPG-GAE, for ablations). The adaptive
+        variants choose eta from a sample-wise covariance that depends on the action, so they are not exactly unbiased.
+    :param policy_update: ``"trpo"`` (natural gradient step to the KL bound with a line search), ``"adam"``
+        (``policy_gradient_steps`` Adam steps) or ``"ppo"`` (PPO's clipped surrogate on A_hat - eta A_bar plus the
+        analytic term, ``n_epochs`` of minibatches, in one loss with V_phi's, at ``learning_rate``)
+    :param target_kl: KL bound of the trust region (paper: 0.01); for ``"adam"`` the steps stop beyond it, for
+        ``"ppo"`` the epochs stop beyond 1.5 ``target_kl`` of approximate KL (``None``: no early stop, ``"ppo"`` only)
     :param cg_max_steps: Conjugate gradient iterations
     :param cg_damping: Damping added to the Fisher-vector product
     :param line_search_shrinking_factor: Step reduction per line-search iteration
@@ -115,84 +103,41 @@ class QProp(OnPolicyAlgorithm):
     :param vf_coef: For ``policy_update="ppo"``: value-function coefficient of the loss
     :param max_grad_norm: For ``policy_update="ppo"``: the maximum norm of the loss's gradient (actor and V_phi)
     :param normalize_advantage: Standardise the learning signal l = A_hat - eta A_bar
-    :param analytic_scaling: With ``normalize_advantage``: ``"consistent"`` divides the analytic term by the same
-        std as l, so the estimator stays a positive multiple of Eq. 9 (unbiased); ``"original"`` leaves it
-        undivided, as the authors' code did. That over-weights the DDPG-like term (a biased interpolation
-        towards DDPG; Tucker et al., 2018). Has no effect without ``normalize_advantage``.
+    :param analytic_scaling: With ``normalize_advantage``: ``"consistent"`` divides the analytic term by the same std
+        (unbiased); ``"original"`` leaves it undivided, as the authors' code did (biased towards DDPG; Tucker et al., 2018)
     :param qf_learning_rate: Adam learning rate of the critic Q_w (paper: 1e-3 or 1e-4)
     :param qf_batch_size: Minibatch size of the critic (paper: 64)
     :param qf_updates_ratio: Critic gradient steps per collected env step (paper: 0.1, 0.5, 1.0)
     :param buffer_size: Replay buffer size (paper: 1e6)
-    :param learning_starts: Transitions in the replay buffer before the critic is trained; until then the
-        control variate is off (rllab's ``min_pool_size``)
-    :param tau: Polyak coefficient of the critic target, target <- (1 - tau) target + tau Q_w (paper: 0.001,
-        written there as 0.999 for the kept fraction)
-    :param target_policy_noise: TD3's target policy smoothing: std of the Gaussian noise added to mu(s') in the
-        critic's target, in units of the action space's half-range (TD3: 0.2); 0 (default, the paper) adds none
+    :param learning_starts: Transitions in the replay buffer before the critic is trained; until then the control
+        variate is off (rllab's ``min_pool_size``)
+    :param tau: Polyak coefficient of the critic target, target <- (1 - tau) target + tau Q_w (paper: 0.001)
+    :param target_policy_noise: TD3's target policy smoothing: std of the noise added to mu(s') in the critic's
+        target, in half-ranges of the action space (TD3: 0.2); 0 (default, the paper) adds none
     :param target_noise_clip: the noise is clipped to +-``target_noise_clip`` half-ranges (TD3: 0.5)
-    :param nu: Weight of the off-policy term (Appendix C, Eq. 17; IPG): the step follows
-        ``(1 - nu) g_onpolicy + nu g_offpolicy``, where g_onpolicy is the Q-Prop estimator above and
-        g_offpolicy = E_replay[grad_a Q_w(s, a)|_{a=mu(s)} grad mu(s)] is the deterministic policy gradient on
-        ``off_policy_batch_size`` states drawn from the replay buffer. ``0`` (default) is Q-Prop; ``1`` is a
-        deterministic policy gradient inside the trust region. **Any nu > 0 is biased**: g_offpolicy is only as good
-        as the critic's action gradient, on states the current policy may no longer visit (IPG, Theorem 1, bounds
-        the bias by the critic's error and the distance between the current and the replay policies).
-        ``"auto"`` chooses nu every iteration: the nu that maximises the expected cosine between ``nu_horizon``
-        steps of g(nu) and the true gradient, from unbiased estimates of ``|g*|^2``, ``<E g_off, g*>``, ``|E g_off|^2`` and the
-        variances of both terms (time segments of the batch, groups of replay states), averaged across iterations
-        (see :mod:`sb3_qprop.common.interpolation`). Still biased: it trades bias for variance, it does not remove it.
+    :param nu: Weight of the off-policy term (Appendix C, Eq. 17; IPG): the step follows ``(1 - nu) g_onpolicy + nu
+        g_offpolicy``, the deterministic policy gradient on replay states. ``0`` (default) is Q-Prop; **any nu > 0 is
+        biased**. ``"auto"`` picks nu each iteration by the expected cosine with the true gradient (still biased).
     :param off_policy_batch_size: Replay states per iteration for the off-policy term (used when nu != 0)
-    :param off_policy_window: Draw the replay states from the most recent ``off_policy_window`` transitions only
+    :param off_policy_window: Draw the replay states from the ``off_policy_window`` most recent transitions only
         (closer to the current policy); ``None``: the whole buffer
-    :param nu_horizon: For ``nu="auto"``: the number of iterations over which the bias of the off-policy term is
-        assumed to add up while the noise of the on-policy term averages out (H above); larger trusts the critic less
-    :param nu_metric: For ``nu="auto"``: the inner product in which the cosine between g(nu) and the true gradient is
-        measured; ``None`` (default): the policy step's own, ``"fisher"`` with ``policy_update="trpo"`` and
-        ``"euclidean"`` with ``"adam"``. ``"euclidean"``: in parameter space. ``"fisher"`` (``policy_update="trpo"``
-        only): in the inverse Fisher's, <a, b> = a^T F^-1 b with the F of the trust-region step (batch states, and
-        replay states with ``replay_trust_region``): the cosine of the natural-gradient steps F^-1 g(nu) that the
-        policy takes, which gain a surrogate improvement of ``<g*, F^-1 g(nu)> / |g(nu)|_F^-1`` per unit of sqrt(2 KL). F is
-        estimated on ``AUTO_NU_FISHER_STATES`` evenly spaced states of each set; the cost is one batched CG solve
-        (``cg_max_steps``) of the 2 ``AUTO_NU_SEGMENTS`` segment gradients per iteration
-    :param interpolate_log_std: ``True`` (the estimator of Eq. 17 as written): nu also weighs the log-std's
-        gradient, which the off-policy term lacks, so nu = 1 leaves sigma unchanged. ``False``: nu weighs the mean
-        network's gradient only and the log-std keeps its on-policy gradient at full weight (the Fisher of a Gaussian
-        policy is block-diagonal in mu and log sigma, so the two blocks are separate estimation problems); with
-        ``"auto"``, nu is then chosen from the mean network's gradients alone
-    :param replay_trust_region: With nu != 0 and ``policy_update="trpo"``: bound the step's KL divergence on the
-        replay states by ``target_kl`` too, not only on the batch states. The off-policy term pushes the policy where
-        the replay states are, and unbounded there the step's KL on them was measured at 10 to 15 times the batch's
-        (HalfCheetah-v5, ``nu="auto"``); IPG's bias bound grows with that distance. Not yet benchmarked.
-    :param fused_critic: Train the critic through ``FusedCriticTrainer`` (hand-written backward pass, flat Adam), which
-        computes the same updates as the autograd path several times faster; it applies to the default ReLU critic
-        with Adam, other critics use autograd. It relies on two private torch operations: where they are missing or
-        disagree with autograd (checked once per model), a warning says so and the critic trains with autograd.
-    :param async_critic: Train the critic in a process of its own while the next batch is collected (Section 3.4 of the
-        paper: Q_w "can be [fit] asynchronously from the data collection"), so that with two or more cores its training
-        leaves the critical path. This departs from Algorithm 1's order by one iteration: the policy step of iteration k
-        uses the critic trained on the replay buffer as it stood at the end of collection k - 1 (batch k joins the buffer
-        after that round), with mu(s') from the actor of that time (the policy that collected batch k, the same actor
-        the synchronous round of iteration k uses). A_bar, eta, the analytic term and the off-policy term of one policy
-        step all come from that one critic snapshot, so the control-variate identity holds as before. The round of the
-        last iteration of ``learn()`` ends before ``learn()`` returns, and the first policy step of a ``learn()`` call
-        uses the critic as it is. The critic process draws its minibatches (and target smoothing noise) from its own
-        generators, seeded at every round from the model's numpy generator: the same seed gives the same result. The
-        model must be on the CPU (``learn()`` checks it; load with ``device="cpu"``). The replay buffer is kept in
-        shared memory (/dev/shm), which takes its full size (``buffer_size`` transitions: 5.6 GB for 1e6 of
-        Humanoid-v5's, 0.2 GB of Hopper-v5's) at the first critic round, however little of it is filled; ``learn()``
-        checks first that /dev/shm and the available memory hold it. Outside ``learn()`` (a direct call of
-        ``train()``) the critic trains in the main process. See docs/qprop.md.
-    :param async_critic_start_method: How the critic process is started (``multiprocessing``): ``"spawn"`` (default:
-        safe where the main process runs threads; it imports the main module again, so a script that trains at import
-        time must do so under ``if __name__ == "__main__":``), ``"forkserver"`` or ``"fork"`` (starts at once; the
-        critic process then runs torch with one thread, as PyTorch's DataLoader workers do, but fork is unsafe where
-        other threads of the main process hold locks). One process per ``learn()`` call, started at its first critic
-        round, stopped when ``learn()`` returns or raises. A process that dies while starting, or is not ready within
-        ``sb3_qprop.common.async_critic.STARTUP_TIMEOUT`` seconds (120; a script may set it), raises a RuntimeError
-        that names the likely cause.
-    :param replay_buffer_class: Replay buffer class (``ReplayBuffer`` or a subclass). With SB3's
-        ``NStepReplayBuffer`` the critic learns from n-step returns, bootstrapping with the samples' gamma^n; its
-        ``gamma`` defaults to the model's and may not differ from it.
+    :param nu_horizon: For ``nu="auto"``: the iterations over which the bias of the off-policy term is assumed to
+        add up while the noise of the on-policy term averages out; larger trusts the critic less
+    :param nu_metric: For ``nu="auto"``: the inner product of that cosine, ``"euclidean"`` or ``"fisher"`` (the
+        inverse Fisher's, ``policy_update="trpo"`` only); ``None`` (default): the policy step's own
+    :param interpolate_log_std: ``True`` (Eq. 17 as written): nu also weighs the log-std's gradient, which the
+        off-policy term lacks; ``False``: the log-std keeps its on-policy gradient at full weight
+    :param replay_trust_region: With nu != 0 and ``policy_update="trpo"``: bound the step's KL on the replay states by
+        ``target_kl`` too, not only on the batch states
+    :param fused_critic: Train the critic through the fused trainer (the same updates as autograd, several times
+        faster; the default critic with Adam only, with a warning and autograd where torch lacks what it needs)
+    :param async_critic: Train the critic in a process of its own while the next batch is collected (Section 3.4),
+        which lags Algorithm 1 by one iteration; the model must be on the CPU, and the replay buffer is kept in shared
+        memory at its full size (see docs/qprop.md, "Training the critic while the next batch is collected")
+    :param async_critic_start_method: How the critic process starts: ``"spawn"`` (default; a script must train under
+        ``if __name__ == "__main__":``), ``"forkserver"`` or ``"fork"``
+    :param replay_buffer_class: Replay buffer class (``ReplayBuffer`` or a subclass; with SB3's ``NStepReplayBuffer``
+        the critic learns from n-step returns, its ``gamma`` the model's)
     :param replay_buffer_kwargs: Keyword arguments for the replay buffer
     :param rollout_buffer_class: Rollout buffer class to use. If ``None``, it will be automatically selected.
     :param rollout_buffer_kwargs: Keyword arguments to pass to the rollout buffer on creation
