@@ -1,5 +1,5 @@
 """
-Analysis of the benchmark runs of ``benchmarks/run.py``: learning curves, a Table-1-style markdown table and a csv.
+Analysis of the benchmark runs of ``benchmarks.run``: learning curves, a Table-1-style markdown table and a csv.
 
 Reads every ``RESULTS/runs/*/result.json`` (finished runs only: run.py writes it last) or, for a ``--record`` folder,
 every ``RECORD/*.json``, of each ``--results`` folder (several: merged, each run once; a run with different results
@@ -20,7 +20,7 @@ in two folders is refused), and writes into ``--out``:
 Mean of the evaluation curve (the sample-efficiency number): the area under the eval-return curve from step 0 to the
 budget, divided by the budget. The curve is the linear interpolation of the evaluations (step, mean return), with the
 first evaluation's value held back to step 0 and the last one's held on to the budget (trapezoid rule, see
-:func:`curve_mean`). A run whose evaluations stop early (its last one within the budget is at or before
+:func:`benchmarks.common.curve_mean`). A run whose evaluations stop early (its last one within the budget is at or before
 ``budget - eval_freq``, so one or more are missing) has no such number: it is left out of that column and of the
 aggregate, the cell says how many runs it holds, and the table lists the runs left out.
 
@@ -48,8 +48,8 @@ The header's commands (run.py's and each run's zoo command) are written to be re
 
 Example::
 
-    python benchmarks/analyze.py --results benchmarks/results --out docs/benchmarks
-    python benchmarks/analyze.py --relativise docs/benchmarks/table.md  # only that rewrite, for an older report
+    python -m benchmarks.analyze --results benchmarks/results --out docs/benchmarks
+    python -m benchmarks.analyze --relativise docs/benchmarks/table.md  # only that rewrite, for an older report
 """
 
 import argparse
@@ -67,7 +67,21 @@ import matplotlib as mpl
 import numpy as np
 from matplotlib.figure import Figure
 
-ROOT = Path(__file__).resolve().parents[1]
+from benchmarks.common import (
+    DOCS,
+    N_FINAL_EVALS,
+    RESULTS,
+    ROOT,
+    curve_mean,
+    episodes_by,
+    eval_curve,
+    final_return,
+    load_results,
+    max_return,
+    method_of,
+    reaches_budget,
+    threshold_crossing,
+)
 
 #: Reward thresholds of Gu et al. (2017), Table 1, by env name without version; InvertedPendulum and Pendulum added.
 THRESHOLDS = {
@@ -81,9 +95,6 @@ THRESHOLDS = {
     "InvertedPendulum": 950.0,
     "Pendulum": -200.0,
 }
-
-#: Final return: mean of each seed's last this many evaluations.
-N_FINAL_EVALS = 3
 
 #: Normalisation of the aggregate, by env name without version: (score 0, score 1) = D4RL's random and expert
 #: policy scores (Fu et al., 2020, ``d4rl/infos.py``: ``REF_MIN_SCORE``, ``REF_MAX_SCORE``), recorded on the v0-v2
@@ -193,45 +204,6 @@ def relativise_report(text: str) -> str:
     return "\n".join(lines)
 
 
-def method_of(result: dict[str, Any]) -> str:
-    """:return: the method label of a run: ``<algo>`` or ``<algo>-<variant>``"""
-    return result["algo"] + (f"-{result['variant']}" if result.get("variant") else "")
-
-
-def result_files(folder: Path) -> list[Path]:
-    """
-    :param folder: a results folder of run.py (``RESULTS/runs/<name>/result.json``) or a record folder of its
-        ``--record`` (``RECORD/<name>.json``)
-    :return: the result files in it, sorted
-    """
-    return sorted((folder / "runs").glob("*/result.json")) or sorted(folder.glob("*.json"))
-
-
-def load_results(folders: Path | Sequence[Path]) -> list[dict[str, Any]]:
-    """
-    Read and merge the finished runs of one or more results or record folders (see :func:`result_files`), e.g. those
-    of several machines that each ran a ``--shard`` of a grid.
-
-    :return: the runs, sorted by run name, each once: a run found in several folders counts once if its results are
-        the same everywhere (a record is a copy of its result.json)
-    :raises ValueError: if a run has different results in two places (two machines ran it, or it was rerun), or a
-        file is not a result of run.py
-    """
-    found: dict[str, tuple[Path, dict[str, Any]]] = {}
-    for folder in [folders] if isinstance(folders, Path) else folders:
-        for path in result_files(folder):
-            with path.open() as file:
-                result = json.load(file)
-            if not isinstance(result, dict) or "name" not in result or "eval" not in result:
-                raise ValueError(f"{path} is not a result.json of run.py")
-            if result["name"] in found and found[result["name"]][1] != result:
-                raise ValueError(
-                    f"run {result['name']} has different results in {found[result['name']][0]} and {path}: keep one"
-                )
-            found.setdefault(result["name"], (path, result))
-    return [found[name][1] for name in sorted(found)]
-
-
 def method_sort_key(method: str) -> tuple[int, str]:
     """Sort methods as QProp, TRPO, PPO, then others; variants after their algorithm's plain run."""
     algo = method.split("-")[0]
@@ -252,42 +224,6 @@ def std(values: Sequence[float]) -> float:
     return float(np.std(values, ddof=1)) if len(values) > 1 else (0.0 if len(values) == 1 else float("nan"))
 
 
-def eval_curve(result: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """
-    :return: a run's eval timesteps and mean eval returns within its step budget (runs may train past ``steps`` to
-        finish their last batch, by a different amount per algorithm, so evals after it are left out)
-    """
-    timesteps = np.asarray(result["eval"]["timesteps"], dtype=np.int64)
-    keep = timesteps <= result["steps"]
-    return timesteps[keep], np.asarray(result["eval"]["mean_returns"], dtype=float)[keep]
-
-
-def curve_mean(timesteps: np.ndarray, returns: np.ndarray, budget: int) -> float:
-    """
-    :param timesteps: a run's eval timesteps (increasing, within the budget)
-    :param returns: its mean eval return at each
-    :param budget: its step budget
-    :return: the mean of its evaluation curve: the area under the curve from step 0 to ``budget`` over ``budget``,
-        with the curve linear between evaluations, the first evaluation's value held back to step 0 and the last
-        one's held on to the budget (trapezoid rule); nan without evaluations. With evaluations every ``f`` steps up to
-        the budget (``K`` of them): ``(1.5 r_1 + r_2 + ... + r_{K-1} + 0.5 r_K) / K``.
-    """
-    if len(timesteps) == 0:
-        return float("nan")
-    steps = np.concatenate(([0], timesteps, [budget])).astype(float)
-    values = np.concatenate(([returns[0]], returns, [returns[-1]]))
-    return float(np.sum(np.diff(steps) * (values[1:] + values[:-1]) / 2) / budget)
-
-
-def reaches_budget(timesteps: np.ndarray, budget: int, eval_freq: int) -> bool:
-    """
-    :return: whether a run's evaluations go on to its budget: its last one within the budget is after
-        ``budget - eval_freq`` (rl-zoo3 evaluates every ``n_envs * (eval_freq // n_envs)`` steps, at most
-        ``eval_freq`` apart, so a run that went on to the budget has one there)
-    """
-    return len(timesteps) > 0 and int(timesteps[-1]) > budget - eval_freq
-
-
 def seed_stats(result: dict[str, Any], threshold: float | None) -> dict[str, Any]:
     """
     :return: one run's max eval return, mean of the evaluation curve (nan if its evaluations stop early, see
@@ -296,24 +232,17 @@ def seed_stats(result: dict[str, Any], threshold: float | None) -> dict[str, Any
     """
     timesteps, returns = eval_curve(result)
     complete = reaches_budget(timesteps, result["steps"], result["eval_freq"])
-    stats: dict[str, Any] = {
-        "max_return": float(returns.max()) if len(returns) else float("nan"),
+    step = None if threshold is None else threshold_crossing(timesteps, returns, threshold)
+    return {
+        "max_return": max_return(returns),
         "curve_mean": curve_mean(timesteps, returns, result["steps"]) if complete else float("nan"),
         "reaches_budget": complete,
         "last_eval": int(timesteps[-1]) if len(timesteps) else None,
-        "final_return": float(returns[-N_FINAL_EVALS:].mean()) if len(returns) else float("nan"),
-        "steps_to_threshold": None,
-        "episodes_to_threshold": None,
+        "final_return": final_return(returns),
+        "steps_to_threshold": step,
+        "episodes_to_threshold": None if step is None else episodes_by(result, step),
         "wall_time_s": result["wall_time_s"],
     }
-    if threshold is not None:
-        crossed = np.flatnonzero(returns >= threshold)
-        if len(crossed):
-            step = int(timesteps[crossed[0]])
-            stats["steps_to_threshold"] = step
-            episode_steps = np.asarray(result["train_episodes"]["timesteps"])
-            stats["episodes_to_threshold"] = int(np.count_nonzero(episode_steps <= step))
-    return stats
 
 
 def summarize(results: list[dict[str, Any]], overrides: dict[str, float] | None = None) -> list[dict[str, Any]]:
@@ -957,10 +886,10 @@ def main(argv: list[str] | None = None) -> int:
         "--results",
         nargs="+",
         type=Path,
-        default=[ROOT / "benchmarks" / "results"],
+        default=[RESULTS],
         help="run.py's results folders or --record folders, merged (a run in several must have the same results)",
     )
-    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks", help="output folder")
+    parser.add_argument("--out", type=Path, default=DOCS, help="output folder")
     parser.add_argument("--band", choices=["std", "minmax"], default="std", help="shaded band: ±1 std or min-max across seeds")
     parser.add_argument(
         "--threshold",

@@ -19,7 +19,7 @@ For each env in ``--envs`` and each critic option in ``--options``:
    statistics and read-only access to the replay buffer. It restores the global random states (python, numpy, torch)
    afterwards, so the training goes on exactly as it would without the measurement (the training model's parameter
    fingerprint is recorded at every snapshot; the smoke test checks that an extra snapshot does not change it). On
-   the copy, with ``normalize_advantage=False`` as in benchmarks/variance.py:
+   the copy, with ``normalize_advantage=False`` as in ``benchmarks.variance``:
 
    - reference gradient g*: ``--reference-steps`` on-policy steps in batches of ``n_envs * n_steps`` (the training
      batch), the plain GAE estimator (``estimate_policy_gradient(eta_mode="none", nu=0.0)``), averaged;
@@ -38,12 +38,14 @@ For each env in ``--envs`` and each critic option in ``--options``:
    - the wall-clock seconds of the training up to the snapshot (measurement excluded) and the mean return of the last
      100 training episodes.
 
-   ``parameter_snapshot`` (benchmarks/variance.py) before and after checks that the measurement changed nothing.
+   ``parameter_snapshot`` (``benchmarks.variance``) before and after checks that the measurement changed nothing.
 
-    python benchmarks/critic.py     # Hopper-v5 and HalfCheetah-v5, all options: writes docs/benchmarks/critic.md, critic.json
-    python benchmarks/critic.py --envs Pendulum-v1 --train-steps 2000 --n-steps 200 --learning-starts 400 \\
+From the repository root::
+
+    python -m benchmarks.critic     # Hopper-v5 and HalfCheetah-v5, all options: writes docs/benchmarks/critic.md, critic.json
+    python -m benchmarks.critic --envs Pendulum-v1 --train-steps 2000 --n-steps 200 --learning-starts 400 \\
         --qf-updates-ratio 0.25 --reference-steps 800 --replay-states 1000 --output /tmp/critic   # smoke run
-    python benchmarks/critic.py --from-json docs/benchmarks/critic.json   # rewrite critic.md only
+    python -m benchmarks.critic --from-json docs/benchmarks/critic.json   # rewrite critic.md only
 
 critic.json is written after every run, so an interrupted benchmark keeps what it measured. A ``notes`` list in it (a
 reading written by hand after the run) is rendered under the Reading of critic.md, also by ``--from-json``.
@@ -64,14 +66,14 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from machine import machine_info
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import set_random_seed
 from stable_baselines3.common.vec_env import VecNormalize
 from torch.nn import functional as F
-from variance import cosine, flatten, freeze, parameter_snapshot
 
+from benchmarks.common import make_env, module_command, rewrite_report
+from benchmarks.machine import machine_info, machine_text
+from benchmarks.variance import cosine, flatten, freeze, parameter_snapshot
 from sb3_qprop import QProp
 from sb3_qprop.common.control_variate import control_variate_stats
 from sb3_qprop.common.critic import td_target
@@ -109,11 +111,6 @@ DPG_KINDS = {
 }
 
 
-def make_env(env_id: str, n_envs: int, seed: int) -> VecNormalize:
-    """:return: ``n_envs`` envs in a ``DummyVecEnv`` (with ``Monitor``) in VecNormalize, as the zoo's ``normalize: true``"""
-    return VecNormalize(make_vec_env(env_id, n_envs=n_envs, seed=seed), norm_obs=True, norm_reward=True, gamma=0.99)
-
-
 @contextlib.contextmanager
 def preserved_random_state() -> Iterator[None]:
     """Restore the global random states of python, numpy and torch on exit."""
@@ -138,7 +135,7 @@ def frozen_copy(model: QProp, env_id: str, seed: int) -> QProp:
     vec_normalize = model.get_vec_normalize_env()
     assert vec_normalize is not None
     statistics: VecNormalize = pickle.loads(pickle.dumps(vec_normalize))  # without its envs (VecNormalize.__getstate__)
-    statistics.set_venv(make_vec_env(env_id, n_envs=model.n_envs, seed=seed))
+    statistics.set_venv(make_env(env_id, seed, n_envs=model.n_envs))
     copy = QProp.load(buffer, env=statistics, device="cpu")
     copy.replay_buffer = model.replay_buffer
     freeze(copy, seed, normalize_advantage=False)
@@ -412,9 +409,8 @@ def option_kwargs(option: str, args: argparse.Namespace) -> dict[str, Any]:
 def train_and_measure(env_id: str, option: str, args: argparse.Namespace) -> dict[str, Any]:
     """Train one option on one env, measuring at the snapshots. :return: its results"""
     set_random_seed(args.seed)
-    model = QProp(
-        "MlpPolicy", make_env(env_id, args.n_envs, args.seed), seed=args.seed, device="cpu", **option_kwargs(option, args)
-    )
+    env = make_env(env_id, args.seed, n_envs=args.n_envs, normalize=True)
+    model = QProp("MlpPolicy", env, seed=args.seed, device="cpu", **option_kwargs(option, args))
     callback = SnapshotCallback(args.snapshots, env_id, args.seed + 1, args)
     model.learn(args.train_steps, callback=callback)
     train_s, train_cpu_s = callback.train_seconds()
@@ -563,9 +559,7 @@ def to_markdown(result: dict) -> str:
         f"{setup['replay_states']} replay states ({setup['replay_groups']} groups)",
         f"- Wall time: {result['wall_s']:.0f} s"
         + ("" if result["complete"] else " so far: **incomplete**, the runs not listed below were not (yet) measured"),
-        f"- Machine: {info['cpu']}, {info['platform']}, Python {info['python']}, torch {info['torch']} "
-        f"({info['torch_threads']} thread), SB3 {info['stable_baselines3']}, sb3-contrib {info['sb3_contrib']}, "
-        f"gymnasium {info['gymnasium']}, mujoco {info['mujoco']}",
+        f"- Machine: {machine_text(info)}",
         "",
         "Cosines are to the reference g*, over all actor parameters / over the mean network only (the DPG has no "
         f"log_std component), with the 95% bootstrap interval of the mean-network cosine ({setup['n_bootstrap']} "
@@ -639,14 +633,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if args.from_json is not None:
-        result = json.loads(args.from_json.read_text())
-        args.output.mkdir(parents=True, exist_ok=True)
-        write_report(result, args.output)
+        rewrite_report(args.from_json, args.output, write_report)
         return
     th.set_num_threads(1)
     start = time.perf_counter()
     results: dict[str, dict[str, Any]] = {env_id: {} for env_id in args.envs}
-    command = "python benchmarks/critic.py" + (" " + " ".join(sys.argv[1:] if argv is None else argv)).rstrip()
+    command = module_command("benchmarks.critic", sys.argv[1:] if argv is None else argv)
     result = {
         "command": command,
         "complete": False,

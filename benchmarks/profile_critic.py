@@ -1,7 +1,8 @@
 """
-Profile the critic update with torch.profiler: the SB3-style update of ``speed.py`` next to QProp's ``_train_critic``.
+Profile the critic update with torch.profiler: the SB3-style update of ``benchmarks.speed`` next to QProp's
+``_train_critic``. From the repository root::
 
-    python benchmarks/profile_critic.py [--env Hopper-v5] [--updates 500]
+    python -m benchmarks.profile_critic [--env Hopper-v5] [--updates 500]
 
 Prints the top operators of each by self CPU time (docs/benchmarks/speed_profile.md shows one run).
 """
@@ -9,9 +10,9 @@ Prints the top operators of each by self CPU time (docs/benchmarks/speed_profile
 import argparse
 
 import torch as th
-from speed import sb3_style_critic_update
 from torch.profiler import ProfilerActivity, profile
 
+from benchmarks.speed import sb3_style_critic_update
 from sb3_qprop import QProp
 
 

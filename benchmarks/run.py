@@ -20,11 +20,11 @@ several machines or sessions keeps its finished runs in a folder that is committ
 
 Many machines: ``--shard K/N`` runs only the runs ``i`` of the grid (in launch order, counted from 0) with
 ``i % N == K - 1``; give each machine its own ``--results`` (and ``--record``) folder, and pass all the folders to
-``analyze.py --results``.
+``python -m benchmarks.analyze --results``.
 
-Example (the main comparison)::
+Example (the main comparison, from the repository root)::
 
-    python benchmarks/run.py --algos qprop trpo ppo --envs Hopper-v5 HalfCheetah-v5 Walker2d-v5 --seeds 0 1 2 --steps 300000
+    python -m benchmarks.run --algos qprop trpo ppo --envs Hopper-v5 HalfCheetah-v5 Walker2d-v5 --seeds 0 1 2 --steps 300000
 """
 
 import argparse
@@ -32,10 +32,8 @@ import contextlib
 import csv
 import datetime
 import fcntl
-import importlib.metadata
 import json
 import os
-import platform
 import shlex
 import shutil
 import signal
@@ -50,11 +48,10 @@ from typing import Any
 
 import numpy as np
 import yaml
-from machine import cpu_model
-from train_log import parse_tables
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_RESULTS = ROOT / "benchmarks" / "results"
+from benchmarks.common import RESULTS, ROOT, command_line, final_return, max_return, read_json, write_json
+from benchmarks.machine import machine, versions
+from benchmarks.train_log import parse_tables
 
 #: QProp ablation (``--ablation``): control-variate variants and the authors' scaling of the analytic term.
 #: Values are rl-zoo3 ``--hyperparams`` items, which rl-zoo3 evaluates as Python: strings need inner quotes.
@@ -86,9 +83,6 @@ TRAIN_LOG_KEYS = (
 #: against): with :func:`split_method` they keep run names unambiguous where an algorithm's name holds the '-' of
 #: ``<algo>-<variant>`` (no ``qprop`` variant may be named ``ppo`` or ``ppo-...``).
 QPROP_ALGOS = ("qprop", "qprop-ppo")
-
-#: Distributions whose versions go into every result.json.
-PACKAGES = ["torch", "stable-baselines3", "sb3-contrib", "rl-zoo3", "gymnasium", "mujoco", "sb3-qprop", "numpy"]
 
 
 @dataclass
@@ -269,30 +263,6 @@ def zoo_command(run: RunSpec, run_dir: Path, args: argparse.Namespace) -> list[s
     return command
 
 
-def versions() -> dict[str, str]:
-    """:return: python's and the installed distributions' versions (the runs use this same interpreter)"""
-    result = {"python": platform.python_version()}
-    for package in PACKAGES:
-        try:
-            result[package] = importlib.metadata.version(package)
-        except importlib.metadata.PackageNotFoundError:
-            result[package] = "not installed"
-    return result
-
-
-def machine() -> dict[str, Any]:
-    """:return: platform, CPU model and core counts"""
-    info: dict[str, Any] = {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "cpu_model": cpu_model(),
-        "cpu_count": os.cpu_count(),
-    }
-    if hasattr(os, "sched_getaffinity"):
-        info["cpus_available"] = len(os.sched_getaffinity(0))
-    return info
-
-
 def git_info() -> dict[str, Any]:
     """:return: commit and dirty flag of the source checkout (empty if not a git checkout)"""
     try:
@@ -423,24 +393,13 @@ def collect_result(
         "finished_at": datetime.datetime.now().isoformat(timespec="seconds"),
         "command": shlex.join(command),
         "environment_variables": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
-        "runner_command": shlex.join([sys.executable, *sys.argv]),
+        "runner_command": shlex.join(command_line()),  # python -m benchmarks.run ... (older records: benchmarks/run.py)
         "root": str(ROOT),  # the zoo command's working directory: analyze.py writes its paths relative to it
         "zoo_log_dir": str(log_dir.relative_to(run_dir)),
         "versions": versions(),
         "machine": machine(),
         "git": git_info(),
     }
-
-
-def write_json(path: Path, data: dict[str, Any], compact: bool = False) -> None:
-    """Write ``data`` to ``path`` atomically (temporary file, then rename); ``compact``: no whitespace (records)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w") as file:
-        if compact:
-            json.dump(data, file, separators=(",", ":"))
-        else:
-            json.dump(data, file, indent=1)
-    os.replace(tmp, path)
 
 
 @dataclass
@@ -525,11 +484,10 @@ def finish(running: Running, args: argparse.Namespace) -> dict[str, Any] | None:
         args.record.mkdir(parents=True, exist_ok=True)
         write_json(args.record / f"{name}.json", result, compact=True)
     returns = result["eval"]["mean_returns"]
-    final = np.mean(returns[-3:]) if returns else float("nan")
     cpu = f" ({running.cpu_time:.0f} CPU s)" if running.cpu_time is not None else ""
     log(
-        f"done {name} in {wall_time:.0f} s{cpu}: {len(returns)} evals, max eval {max(returns, default=float('nan')):.1f}, "
-        f"final (last 3) {final:.1f}, {len(result['train_episodes']['returns'])} training episodes"
+        f"done {name} in {wall_time:.0f} s{cpu}: {len(returns)} evals, max eval {max_return(returns):.1f}, "
+        f"final (last 3) {final_return(returns):.1f}, {len(result['train_episodes']['returns'])} training episodes"
     )
     return result
 
@@ -539,7 +497,7 @@ def backfill_train_log(run_dir: Path, record: Path | None) -> None:
     result_path = run_dir / "result.json"
     if not result_path.is_file():
         return
-    result = json.loads(result_path.read_text())
+    result = read_json(result_path)
     if "train_log" in result:
         return
     result["train_log"] = train_log(run_dir)
@@ -549,10 +507,30 @@ def backfill_train_log(run_dir: Path, record: Path | None) -> None:
     log(f"train_log added to {run_dir.name}")
 
 
-def check_existing(run: RunSpec, result_path: Path, args: argparse.Namespace) -> None:
-    """Warn when a kept result was run with other settings than the ones asked for now."""
-    with result_path.open() as file:
-        result = json.load(file)
+def kept_result(run_dir: Path, record: Path | None) -> Path | None:
+    """
+    :param run_dir: a run's folder in the results folder
+    :param record: the ``--record`` folder, if any
+    :return: the result a run of the grid is done with: its ``result.json``, else its record
+        ``RECORD/<name>.json``; None if it has neither (it is still to run)
+    """
+    if (run_dir / "result.json").is_file():
+        return run_dir / "result.json"
+    if record is not None and (record / f"{run_dir.name}.json").is_file():
+        return record / f"{run_dir.name}.json"
+    return None
+
+
+def check_existing(run: RunSpec, result_path: Path, args: argparse.Namespace) -> dict[str, tuple[Any, Any]]:
+    """
+    Warn when a kept result was run with other settings than the ones asked for now. Only the settings are compared,
+    not the command lines: a result's zoo command holds the paths of its machine, and its runner command the form the
+    runner was started in (``python benchmarks/run.py`` before the benchmarks became a package, now ``python -m
+    benchmarks.run``); a run recorded in either form counts as done.
+
+    :return: the differing settings, ``key -> (kept, asked)`` (empty if none)
+    """
+    result = read_json(result_path)
     asked = {
         "steps": args.steps,
         "eval_freq": args.eval_freq,
@@ -562,15 +540,11 @@ def check_existing(run: RunSpec, result_path: Path, args: argparse.Namespace) ->
     diff = {key: (result.get(key), value) for key, value in asked.items() if result.get(key) != value}
     if diff:
         log(f"WARNING {run.name}: kept result.json differs from this command (kept, asked): {diff}")
+    return diff
 
 
-def main(argv: list[str] | None = None) -> int:
-    """
-    Run the grid.
-
-    :param argv: command line arguments (default: ``sys.argv[1:]``)
-    :return: exit status: 0 if every run has its result.json, 1 otherwise
-    """
+def build_parser() -> argparse.ArgumentParser:
+    """:return: the parser of the command line"""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument(
         "--algos", nargs="+", default=["qprop", "trpo", "ppo"], help="rl-zoo3 algorithms (qprop, qprop-ppo, trpo, ppo)"
@@ -581,7 +555,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-freq", type=int, default=10_000, help="evaluate every this many env steps")
     parser.add_argument("--eval-episodes", type=int, default=5, help="deterministic episodes per evaluation")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (each single-threaded)")
-    parser.add_argument("--results", type=Path, default=DEFAULT_RESULTS, help="results folder (runs go to RESULTS/runs/)")
+    parser.add_argument("--results", type=Path, default=RESULTS, help="results folder (runs go to RESULTS/runs/)")
     parser.add_argument(
         "--variants",
         nargs="+",
@@ -620,6 +594,17 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="add train_log to the finished runs' result.json (and records) that were written without it, run nothing",
     )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """
+    Run the grid.
+
+    :param argv: command line arguments (default: ``sys.argv[1:]``)
+    :return: exit status: 0 if every run has its result.json, 1 otherwise
+    """
+    parser = build_parser()
     args = parser.parse_args(argv)
 
     try:
@@ -648,9 +633,9 @@ def main(argv: list[str] | None = None) -> int:
     n_skipped = 0
     for run in runs:
         run_dir = runs_dir / run.name
-        recorded = args.record / f"{run.name}.json" if args.record is not None else None
-        if (run_dir / "result.json").is_file() or (recorded is not None and recorded.is_file()):
-            check_existing(run, run_dir / "result.json" if (run_dir / "result.json").is_file() else recorded, args)
+        kept = kept_result(run_dir, args.record)
+        if kept is not None:
+            check_existing(run, kept, args)
             n_skipped += 1
             continue
         if run_dir.exists():

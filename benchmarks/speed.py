@@ -24,10 +24,12 @@ Speed benchmark, all measured in one run on one machine, reported as ratios (tim
 The measurements are interleaved (A B A B ...) and the median of the per-round ratios is reported. The load average
 at the start and the end is recorded: ratios measured on a loaded machine are not comparable with idle ones.
 
-    python benchmarks/speed.py                       # Hopper-v5, writes docs/benchmarks/speed.md and speed.json
-    python benchmarks/speed.py --rounds 1 --critic-updates 200 --env-steps 2000 --output /tmp/speed   # smoke run
-    python benchmarks/speed.py --async-critic --only-async --env-steps 20000 --rounds 5   # issue 9, idle machine
-    python benchmarks/speed.py --contention --only-async --async-configs dummy:2 --env-steps 20000   # its ceiling
+From the repository root::
+
+    python -m benchmarks.speed                       # Hopper-v5, writes docs/benchmarks/speed.md and speed.json
+    python -m benchmarks.speed --rounds 1 --critic-updates 200 --env-steps 2000 --output /tmp/speed   # smoke run
+    python -m benchmarks.speed --async-critic --only-async --env-steps 20000 --rounds 5   # issue 9, idle machine
+    python -m benchmarks.speed --contention --only-async --async-configs dummy:2 --env-steps 20000   # its ceiling
 """
 
 import argparse
@@ -43,15 +45,15 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
-from machine import machine_info
 from sb3_contrib import TRPO
 from stable_baselines3 import PPO
-from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from torch.nn import functional as F
 
+from benchmarks.common import make_env, module_command
+from benchmarks.machine import machine_info, machine_text
 from sb3_qprop import QProp, QPropPolicy
 from sb3_qprop.common.async_critic import START_METHODS, CriticProcess
 
@@ -209,7 +211,7 @@ def make_async_algo(name: str, env_id: str, vec_env: str, n_envs: int, n_steps: 
     envs in a ``vec_env``, ``n_steps`` per env. QProp takes TRPO's value-function minibatch size, as
     hyperparams/qprop.yml does, so that both fit V_phi in the same number of steps.
     """
-    env = make_vec_env(env_id, n_envs=n_envs, seed=0, vec_env_cls=VEC_ENVS[vec_env])
+    env = make_env(env_id, 0, n_envs=n_envs, vec_env_cls=VEC_ENVS[vec_env])
     batch_size = n_steps * n_envs // 8
     if name == "trpo":
         return TRPO("MlpPolicy", env, n_steps=n_steps, batch_size=batch_size, seed=0)
@@ -483,10 +485,8 @@ def to_markdown(result: dict, command: str) -> str:
         "",
         f"Command: `{command}`",
         "",
-        f"Machine: {info['cpu']}, {info['platform']}, torch {info['torch']} ({info['torch_threads']} thread), "
-        f"SB3 {info['stable_baselines3']}, sb3-contrib {info['sb3_contrib']}, gymnasium {info['gymnasium']}, "
-        f"mujoco {info['mujoco']}, {os.cpu_count()} CPUs. Medians over {result['rounds']} interleaved rounds. Load average "
-        f"(1 min) {start_load[0]:.1f} at the start, {end_load[0]:.1f} at the end.",
+        f"Machine: {machine_text(info, python=False)}, {os.cpu_count()} CPUs. Medians over {result['rounds']} interleaved "
+        f"rounds. Load average (1 min) {start_load[0]:.1f} at the start, {end_load[0]:.1f} at the end.",
         "",
     ]
     if "critic" in result:
@@ -598,8 +598,8 @@ def main() -> None:
             value = " ".join(":".join(map(str, item)) if isinstance(item, tuple) else str(item) for item in value)
         return f"--{name} {value}"
 
-    command = "python benchmarks/speed.py " + " ".join(
-        filter(None, (option(k.replace("_", "-"), v) for k, v in vars(args).items() if k != "output"))
+    command = module_command(
+        "benchmarks.speed", filter(None, (option(k.replace("_", "-"), v) for k, v in vars(args).items() if k != "output"))
     )
     args.output.mkdir(parents=True, exist_ok=True)
     (args.output / "speed.json").write_text(json.dumps(result, indent=2))

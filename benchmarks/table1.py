@@ -1,11 +1,11 @@
 """
 The Table 1 benchmark (Gu et al., 2017, Table 1, on the Gymnasium v5 MuJoCo tasks): QProp, TRPO, PPO and the
 ``qprop-paper-code`` line, 3 seeds, 1M env steps, an evaluation every 20,000 steps; its report, from the runs that
-``benchmarks/run.py --record docs/benchmarks/table1/runs`` recorded.
+``python -m benchmarks.run --record docs/benchmarks/table1/runs`` recorded.
 
 One command, from the repository root::
 
-    python benchmarks/table1.py
+    python -m benchmarks.table1
 
 reads the record folders (``--records``, several merged: each run once, a run with different results in two of them
 refused; default ``docs/benchmarks/table1/runs``) and writes:
@@ -20,11 +20,11 @@ refused; default ``docs/benchmarks/table1/runs``) and writes:
   timesteps, max_return, final_return, curve_mean, steps_to_threshold, wall_s``), ``aggregate.json``,
   ``curves.png`` (the seven domains) and ``performance_profiles.png``.
 
-The numbers are those of ``analyze.py`` (:func:`analyze.seed_stats`: max return, final return = the mean of the last
-3 evaluations, mean of the evaluation curve, steps to threshold; :func:`analyze.aggregate`: IQM and probability of
+The numbers are those of ``benchmarks.analyze`` (:func:`analyze.seed_stats`: max return, final return = the mean of
+the last 3 evaluations, mean of the evaluation curve, steps to threshold; :func:`analyze.aggregate`: IQM and probability of
 improvement with stratified bootstrap intervals). The aggregate's normalised score is ``(score - random) / (threshold
 - random)``: 0 for a uniformly random policy (its mean return over 10 episodes on the v5 task, measured once by
-``python benchmarks/table1.py --measure-random`` into ``docs/benchmarks/table1/random_scores.json``) and 1 for the
+``python -m benchmarks.table1 --measure-random`` into ``docs/benchmarks/table1/random_scores.json``) and 1 for the
 paper's threshold of the domain. Both ends are fixed, so a run's score does not move as the grid fills in (as it
 would with the best run on the domain as the top), and they exist for all seven domains (D4RL's reference scores
 cover three).
@@ -42,15 +42,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import analyze
 import gymnasium as gym
 import numpy as np
-import run
-from analyze import mean_std, method_of, method_sort_key, rerunnable, seed_stats, threshold_for
 from matplotlib.figure import Figure
 
-ROOT = Path(__file__).resolve().parents[1]
-DOCS = ROOT / "docs" / "benchmarks"
+from benchmarks import analyze, run
+from benchmarks.analyze import mean_std, method_sort_key, rerunnable, seed_stats, threshold_for
+from benchmarks.common import DOCS, RESULTS, ROOT, load_results, method_of, read_json
+from benchmarks.machine import versions
 
 #: The domains in the paper's order (its Table 1's rows), as Gymnasium v5 ids.
 DOMAINS = ["Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Humanoid-v5", "Reacher-v5", "Swimmer-v5", "Walker2d-v5"]
@@ -307,7 +306,7 @@ def random_references(path: Path) -> dict[str, tuple[float, float]]:
     """:return: the aggregate's normalisation per env: (random policy's mean return, the paper's threshold)"""
     if not path.is_file():
         return {}
-    scores = json.loads(path.read_text())["scores"]
+    scores = read_json(path)["scores"]
     return {env: (info["mean"], threshold_for(env)) for env, info in scores.items() if threshold_for(env) is not None}
 
 
@@ -331,8 +330,8 @@ def measure_random(path: Path, envs: list[str] = DOMAINS, episodes: int = RANDOM
     data = {
         "what": f"uniformly random actions (action_space.sample(), seeded 0), {episodes} episodes, reset seeds "
         f"0..{episodes - 1}",
-        "command": "python benchmarks/table1.py --measure-random",
-        "versions": run.versions(),
+        "command": "python -m benchmarks.table1 --measure-random",
+        "versions": versions(),
         "scores": scores,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -548,9 +547,9 @@ def progress_markdown(results: list[dict[str, Any]], results_dir: Path | None) -
     for algos, envs in PLAN:
         if algos == ["qprop-paper-code"]:  # QProp's variant "paper-code": the original code's scaling, the paper's eta
             variant = f"--variants {PAPER_CODE_VARIANT}"
-            lines.append(f"python benchmarks/run.py --algos qprop --envs {' '.join(envs)} {variant} {GRID_OPTIONS}")
+            lines.append(f"python -m benchmarks.run --algos qprop --envs {' '.join(envs)} {variant} {GRID_OPTIONS}")
         else:
-            lines.append(f"python benchmarks/run.py --algos {' '.join(algos)} --envs {' '.join(envs)} {GRID_OPTIONS}")
+            lines.append(f"python -m benchmarks.run --algos {' '.join(algos)} --envs {' '.join(envs)} {GRID_OPTIONS}")
     lines += ["```", ""]
     status = {name: "done" if name in done else "running" if name in running else "pending" for name in names}
     counts = {kind: sum(s == kind for s in status.values()) for kind in ("done", "running", "pending")}
@@ -625,7 +624,7 @@ def sharding_markdown() -> str:
             "order from 0, with i % N == K - 1) and its own results and record folders, e.g. on the second of four:",
             "",
             "```bash",
-            f"python benchmarks/run.py --algos trpo ppo --envs {' '.join(LAUNCH_ENVS)} --seeds 0 1 2 --steps {STEPS} "
+            f"python -m benchmarks.run --algos trpo ppo --envs {' '.join(LAUNCH_ENVS)} --seeds 0 1 2 --steps {STEPS} "
             f"--eval-freq {EVAL_FREQ} --shard 2/4 --results benchmarks/results/table1 --record docs/benchmarks/table1/runs_2",
             "```",
             "",
@@ -634,7 +633,7 @@ def sharding_markdown() -> str:
             "folders (two machines ran it, or it was rerun: keep one):",
             "",
             "```bash",
-            "python benchmarks/table1.py --records docs/benchmarks/table1/runs docs/benchmarks/table1/runs_2",
+            "python -m benchmarks.table1 --records docs/benchmarks/table1/runs docs/benchmarks/table1/runs_2",
             "```",
             "",
             "A run recorded in a `--record` folder counts as done there, so a command rerun on any machine with the "
@@ -653,11 +652,11 @@ def report(
     """
     Write the Table 1 report, summary.csv, aggregate.json and the figures.
 
-    :param records: record folders (or results folders) of the runs, merged by :func:`analyze.load_results`
+    :param records: record folders (or results folders) of the runs, merged by :func:`benchmarks.common.load_results`
     :param results_dir: run.py's results folder of the grid here, to tell running runs from pending ones (optional)
     :return: the written files
     """
-    results = [r for r in analyze.load_results(records) if r["env"] in DOMAINS]
+    results = [r for r in load_results(records) if r["env"] in DOMAINS]
     out.mkdir(parents=True, exist_ok=True)
     rows = run_rows(results)
     written = [out / "summary.csv", out / "aggregate.json", out / "curves.png"]
@@ -685,7 +684,7 @@ def report(
     sections = [
         "# Table 1: QProp, TRPO and PPO on the seven MuJoCo domains of Gu et al. (2017)",
         "",
-        "Generated by `python benchmarks/table1.py` from the recorded runs in `docs/benchmarks/table1/runs/` (nothing "
+        "Generated by `python -m benchmarks.table1` from the recorded runs in `docs/benchmarks/table1/runs/` (nothing "
         "in it is typed by hand; rerun the command to refresh it). Files: "
         f"[summary.csv]({link}/summary.csv) (one row per run: `timesteps` the env steps it trained, `final_return` the "
         "mean of its last 3 evaluations within the budget, `curve_mean` empty where its evaluations stop early, "
@@ -739,7 +738,7 @@ def report(
         "",
         analyze.aggregate_markdown(summary).replace("## Aggregate over envs", "## Aggregate over the domains", 1),
         "Normalisation: 0 is a uniformly random policy's mean return over "
-        f"{RANDOM_EPISODES} episodes of the v5 task (measured once, `python benchmarks/table1.py --measure-random`, "
+        f"{RANDOM_EPISODES} episodes of the v5 task (measured once, `python -m benchmarks.table1 --measure-random`, "
         "into random_scores.json), 1 is the paper's threshold of the domain, for every domain alike: fixed ends, so "
         "the scores do not move as the grid fills in, and a score above 1 is a run past the threshold. The "
         "probability of improvement does not depend on the normalisation, the IQM and the profiles do. "
@@ -784,7 +783,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--results",
         type=Path,
-        default=ROOT / "benchmarks" / "results" / "table1",
+        default=RESULTS / "table1",
         help="run.py's results folder of the grid on this machine, only to tell running runs from pending ones",
     )
     parser.add_argument("--bootstrap-reps", type=int, default=analyze.BOOTSTRAP_REPS, help="bootstrap resamples")

@@ -3,8 +3,8 @@ The per-iteration training diagnostics of a run, read back from the tables that 
 into the run's ``stdout.log``: ``nu``, ``off_policy_share``, ``kl_divergence`` and ``kl_divergence_replay``,
 ``nu_critic_cosine``, ... averaged over equal parts of training.
 
-    python benchmarks/train_log.py benchmarks/results/runs/qprop-auto-td3c_Hopper-v5_s0/stdout.log [more logs ...]
-    python benchmarks/train_log.py --keys train/nu train/kl_divergence_replay --parts 3 RUN/stdout.log
+    python -m benchmarks.train_log benchmarks/results/runs/qprop-auto-td3c_Hopper-v5_s0/stdout.log [more logs ...]
+    python -m benchmarks.train_log --keys train/nu train/kl_divergence_replay --parts 3 RUN/stdout.log
 
 Prints one markdown table per log: a row per part of training (by ``time/total_timesteps``), a column per key, the
 mean over the iterations of that part that logged the key.

@@ -46,12 +46,14 @@ estimators, and the variances would not be comparable (cosines are scale-free ei
 Batches come from one environment stream that continues from batch to batch (no reset in between), as during
 training; only the episode that straddles a batch boundary links two batches.
 
-    python benchmarks/variance.py      # Hopper-v5: writes docs/benchmarks/variance.md, variance.json, variance.png
-    python benchmarks/variance.py --batch-sizes 2048 --n-batches 50 --reference-steps 20480  # the committed run
-    python benchmarks/variance.py --env Pendulum-v1 --train-steps 2000 --n-steps-train 500 --learning-starts 500 \\
+From the repository root::
+
+    python -m benchmarks.variance      # Hopper-v5: writes docs/benchmarks/variance.md, variance.json, variance.png
+    python -m benchmarks.variance --batch-sizes 2048 --n-batches 50 --reference-steps 20480  # the committed run
+    python -m benchmarks.variance --env Pendulum-v1 --train-steps 2000 --n-steps-train 500 --learning-starts 500 \\
         --batch-sizes 200 400 --n-batches 3 --reference-steps 800 --reference-batch 400 --bandit-batch-sizes 32 \\
         --bandit-batches 3 --timing-iterations 1 --output /tmp/variance  # smoke
-    python benchmarks/variance.py --from-json docs/benchmarks/variance.json   # rewrite the .md and .png only
+    python -m benchmarks.variance --from-json docs/benchmarks/variance.json   # rewrite the .md and .png only
 """
 
 import argparse
@@ -65,13 +67,13 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
-from machine import machine_info
-from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.utils import set_random_seed
-from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 from torch.func import functional_call, grad, vmap
 
+from benchmarks.common import make_env, module_command, rewrite_report
+from benchmarks.machine import machine_info, machine_text
 from sb3_qprop import QProp
 from sb3_qprop.common.control_variate import control_variate_weights, cross_fitted_eta, fold_index, taylor_advantage
 from sb3_qprop.qprop.qprop import OPTIMAL_ETA_FOLDS
@@ -93,24 +95,11 @@ IDENTITY_RTOL = 1e-4
 BANDIT_ESTIMATORS = ("none", "standard", "optimal")
 
 
-def make_env(env_id: str, seed: int, normalize: bool, vecnormalize_path: Path | None = None) -> VecEnv:
-    """
-    :return: one env in a ``DummyVecEnv`` (with ``Monitor``), wrapped in VecNormalize (observations and rewards, as the
-        zoo's ``normalize: true``) when ``normalize``, or with the statistics loaded from ``vecnormalize_path``
-    """
-    env = make_vec_env(env_id, n_envs=1, seed=seed)
-    if vecnormalize_path is not None:
-        return VecNormalize.load(str(vecnormalize_path), env)
-    if normalize:
-        return VecNormalize(env, norm_obs=True, norm_reward=True, gamma=0.99)
-    return env
-
-
 def train_or_load(args: argparse.Namespace) -> tuple[QProp, float]:
     """:return: the model (trained for ``--train-steps`` or loaded from ``--model``) and the seconds it took"""
     start = time.perf_counter()
     if args.model is not None:
-        env = make_env(args.env, args.seed, normalize=False, vecnormalize_path=args.vecnormalize)
+        env = make_env(args.env, args.seed, vecnormalize_path=args.vecnormalize)
         model = QProp.load(args.model, env=env, device="cpu")
     else:
         env = make_env(args.env, args.seed, normalize=not args.no_normalize)
@@ -572,8 +561,7 @@ def bandit_levels(batch_sizes: list[int], n_batches: int, n_resamples: int, rng:
     The level of eta* on tests/envs.py's QuadraticBandit with the fitted critic of tests/test_estimator.py's
     ``test_variance_reduction_with_fitted_critic`` (its settings and seed): the critic fits r(a), so eta* should be near 1.
     """
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for tests.envs
-    from tests.envs import QuadraticBandit
+    from tests.envs import QuadraticBandit  # the repository root is on the path: the benchmarks run from it
 
     settings = dict(
         n_steps=32,
@@ -716,9 +704,7 @@ def to_markdown(result: dict) -> str:
         f"{setup['frozen_check']}",
         f"- Wall time: {result['wall_s']['total']:.0f} s ({result['wall_s']['train']:.0f} s training or loading, "
         f"{result['wall_s']['reference']:.0f} s reference, {result['wall_s']['batches']:.0f} s batches)",
-        f"- Machine: {info['cpu']}, {info['platform']}, Python {info['python']}, torch {info['torch']} "
-        f"({info['torch_threads']} thread), SB3 {info['stable_baselines3']}, sb3-contrib {info['sb3_contrib']}, "
-        f"gymnasium {info['gymnasium']}, mujoco {info['mujoco']}",
+        f"- Machine: {machine_text(info)}",
         "",
         "Total variance: trace of the covariance of the flattened estimate across batches (sum over parameters of the "
         "per-coordinate variance, ddof=1); the CI of its ratio to `none` is a paired bootstrap over batches "
@@ -993,9 +979,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if args.from_json is not None:
-        result = json.loads(args.from_json.read_text())
-        args.output.mkdir(parents=True, exist_ok=True)
-        write_report(result, args.output)
+        rewrite_report(args.from_json, args.output, write_report)
         return
     th.set_num_threads(1)
     start = time.perf_counter()
@@ -1038,7 +1022,7 @@ def main(argv: list[str] | None = None) -> None:
     iteration_s = {str(size): iteration_seconds(model, size, args.timing_iterations) for size in args.batch_sizes}
 
     vec_normalize = model.get_vec_normalize_env()
-    command = "python benchmarks/variance.py" + (" " + " ".join(sys.argv[1:] if argv is None else argv)).rstrip()
+    command = module_command("benchmarks.variance", sys.argv[1:] if argv is None else argv)
     result = {
         "command": command,
         "setup": {

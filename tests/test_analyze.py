@@ -1,6 +1,6 @@
 """
-Unit tests of benchmarks/analyze.py's mean of the evaluation curve and its aggregate over envs (the rliable
-statistics), on synthetic result.json files with known curves: fast, no training.
+Unit tests of the mean of the evaluation curve (``benchmarks.common``) and of ``benchmarks.analyze``'s aggregate over
+envs (the rliable statistics), on synthetic result.json files with known curves: fast, no training.
 """
 
 import csv
@@ -12,9 +12,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from tests.test_benchmarks_smoke import load_analyze
-
-analyze = load_analyze()
+from benchmarks import analyze, common
 
 BUDGET = 1000
 EVAL_FREQ = 100
@@ -58,7 +56,7 @@ def make_result(method: str, env: str, seed: int, last_eval: int = BUDGET) -> di
         "train_episodes": {"timesteps": [200, 400, 600, 800, 1000], "episodes": [1, 2, 3, 4, 5]},
         "wall_time_s": 60.0,
         "command": f"/venv/bin/python -m sb3_qprop.zoo train --algo {algo} --env {env} -f /repo/benchmarks/runs/{name}",
-        "runner_command": "/venv/bin/python benchmarks/run.py --results /repo/benchmarks/results",
+        "runner_command": "/venv/bin/python -m benchmarks.run --results /repo/benchmarks/results",
         "root": "/repo",
         "versions": {"python": "3.11"},
         "machine": {"cpu_model": "test", "cpu_count": 2, "platform": "test"},
@@ -95,21 +93,21 @@ def test_curve_mean_by_hand() -> None:
     # Evals every 100 steps up to 1000 of r = a + c t; the first held back to step 0: the area is
     # 100 (a + 100 c) + [900 a + c (1000^2 - 100^2) / 2] = 1000 a + 505,000 c, over the budget 1000: a + 505 c.
     steps = np.arange(100, 1001, 100)
-    assert analyze.curve_mean(steps, 3.0 + 2.0 * steps, 1000) == pytest.approx(3.0 + 505 * 2.0)
+    assert common.curve_mean(steps, 3.0 + 2.0 * steps, 1000) == pytest.approx(3.0 + 505 * 2.0)
     returns = np.array([5.0, 1.0, 2.0, 7.0, 3.0, 3.0, 0.0, 4.0, 6.0, 8.0])  # equal spacing: (1.5 r_1 + ... + 0.5 r_K) / K
     expected = (1.5 * returns[0] + returns[1:-1].sum() + 0.5 * returns[-1]) / len(returns)
-    assert analyze.curve_mean(steps, returns, 1000) == pytest.approx(expected)
+    assert common.curve_mean(steps, returns, 1000) == pytest.approx(expected)
     # Uneven evals, the last before the budget (held on to it): 200 * 1 + 300 * (1 + 3) / 2 + 500 * 3 = 2300.
-    assert analyze.curve_mean(np.array([200, 500]), np.array([1.0, 3.0]), 1000) == pytest.approx(2.3)
-    assert np.isnan(analyze.curve_mean(np.array([]), np.array([]), 1000))
+    assert common.curve_mean(np.array([200, 500]), np.array([1.0, 3.0]), 1000) == pytest.approx(2.3)
+    assert np.isnan(common.curve_mean(np.array([]), np.array([]), 1000))
 
 
 def test_reaches_budget() -> None:
     steps = np.arange(100, 1001, 100)
-    assert analyze.reaches_budget(steps, 1000, 100)
-    assert not analyze.reaches_budget(steps[:-1], 1000, 100)  # the eval at 1000 is missing
-    assert analyze.reaches_budget(np.arange(96, 1000, 96), 1000, 100)  # 4 envs: every 96 steps, the last at 960
-    assert not analyze.reaches_budget(np.array([], dtype=int), 1000, 100)
+    assert common.reaches_budget(steps, 1000, 100)
+    assert not common.reaches_budget(steps[:-1], 1000, 100)  # the eval at 1000 is missing
+    assert common.reaches_budget(np.arange(96, 1000, 96), 1000, 100)  # 4 envs: every 96 steps, the last at 960
+    assert not common.reaches_budget(np.array([], dtype=int), 1000, 100)
     # Evals past the budget do not count: a run whose evals stopped early is not rescued by eval_curve's input.
     stats = analyze.seed_stats(make_result("ppo", "Hopper-v5", 0, last_eval=800), None)
     assert not stats["reaches_budget"] and np.isnan(stats["curve_mean"]) and stats["last_eval"] == 800

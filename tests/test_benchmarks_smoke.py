@@ -1,10 +1,10 @@
-"""Smoke test of the benchmark scripts: benchmarks/run.py on a tiny grid, resume behaviour, benchmarks/analyze.py."""
+"""Smoke test of the benchmarks: ``python -m benchmarks.run`` on a tiny grid, resume behaviour, ``benchmarks.analyze``."""
 
 import argparse
 import csv
-import importlib.util
 import json
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +12,9 @@ from typing import Any
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from benchmarks import analyze, run
+from benchmarks.common import ROOT
+
 ENV_ID = "Pendulum-v1"
 # 1500 steps of Pendulum-v1 (three evaluations of 2 episodes), with small batches: QProp and TRPO 256 steps per env
 # (their YAMLs have 2 envs), PPO 128 (4 envs); QProp trains its critic from the first batch on. The variants replace
@@ -31,21 +33,16 @@ RUN_ARGS = [
 NAMES = [f"{method}_{ENV_ID}_s0" for method in ("qprop-none", "qprop-conservative", "ppo", "trpo")]
 
 
-def load_analyze():
-    """:return: benchmarks/analyze.py as a module"""
-    spec = importlib.util.spec_from_file_location("analyze", ROOT / "benchmarks" / "analyze.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def run_script(script: str, *args: str) -> subprocess.CompletedProcess:
-    """Run a benchmarks/ script single-threaded, failing the test with its output if it fails."""
+def run_module(module: str, *args: str) -> subprocess.CompletedProcess:
+    """
+    Run ``python -m benchmarks.<module>`` from the repository root, single-threaded, failing the test with its output if
+    it fails.
+    """
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     process = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / script), *args], capture_output=True, text=True, env=env, cwd=ROOT
+        [sys.executable, "-m", f"benchmarks.{module}", *args], capture_output=True, text=True, env=env, cwd=ROOT
     )
-    assert process.returncode == 0, f"{script} failed:\n{process.stdout}\n{process.stderr}"
+    assert process.returncode == 0, f"benchmarks.{module} failed:\n{process.stdout}\n{process.stderr}"
     return process
 
 
@@ -53,7 +50,7 @@ def run_script(script: str, *args: str) -> subprocess.CompletedProcess:
 def results(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The results folder of the tiny grid, run once for the module."""
     folder = tmp_path_factory.mktemp("bench") / "results"
-    run_script("run.py", *RUN_ARGS, "--results", str(folder))
+    run_module("run", *RUN_ARGS, "--results", str(folder))
     return folder
 
 
@@ -90,7 +87,7 @@ def test_result_files(results: Path) -> None:
         assert result["n_envs"] == {"qprop": 2, "ppo": 4, "trpo": 2}[algo]
         assert result["wall_time_s"] > 0
         assert f"--algo {algo} --env {ENV_ID} -n 1500 --seed 0" in result["command"]
-        assert "benchmarks/run.py" in result["runner_command"]
+        assert shlex.split(result["runner_command"])[:4] == [sys.executable, "-m", "benchmarks.run", *RUN_ARGS[:1]]
         assert result["root"] == str(ROOT)
         for package in ("python", "torch", "stable-baselines3", "sb3-contrib", "rl-zoo3", "gymnasium", "mujoco", "sb3-qprop"):
             assert result["versions"][package]
@@ -102,7 +99,7 @@ def test_result_files(results: Path) -> None:
 
 def test_analyze(results: Path, tmp_path: Path) -> None:
     out = tmp_path / "docs"
-    run_script("analyze.py", "--results", str(results), "--out", str(out), "--threshold", f"{ENV_ID}=-100000")
+    run_module("analyze", "--results", str(results), "--out", str(out), "--threshold", f"{ENV_ID}=-100000")
     for name in (
         f"curves_{ENV_ID}.png",
         f"ablation_{ENV_ID}.png",
@@ -118,7 +115,7 @@ def test_analyze(results: Path, tmp_path: Path) -> None:
     assert "| Mean of eval curve (AUC / budget) |" in table and "## Aggregate over envs (rliable statistics)" in table
     assert "Seeds: 0" in table and "1,500 env steps" in table
     # Commands to rerun from the repository root (the results folder, outside it, stays absolute).
-    assert "\npython benchmarks/run.py --algos qprop ppo trpo " in table and sys.executable not in table
+    assert "\npython -m benchmarks.run --algos qprop ppo trpo " in table and sys.executable not in table
     assert f"\npython -m sb3_qprop.zoo train --algo ppo --env {ENV_ID} -n 1500 --seed 0 -f {results}/runs/" in table
     # Any return crosses the threshold -100000: at the first eval (500 steps).
     # Training episodes completed by then: one of each of QProp's 2 envs (at 400 steps), none of PPO's 4 envs yet (800).
@@ -141,7 +138,7 @@ def test_analyze(results: Path, tmp_path: Path) -> None:
     }
     assert float(rows["qprop-none"]["episodes_to_threshold_mean"]) == 2
     # With the default threshold (-200) nothing crosses in 1500 steps.
-    run_script("analyze.py", "--results", str(results), "--out", str(out))
+    run_module("analyze", "--results", str(results), "--out", str(out))
     assert "not reached" in (out / "table.md").read_text()
 
 
@@ -149,14 +146,14 @@ def test_resume(results: Path) -> None:
     runs = results / "runs"
     before = {name: (runs / name / "result.json").read_bytes() for name in NAMES}
     # Everything done: nothing reruns.
-    process = run_script("run.py", *RUN_ARGS, "--results", str(results))
+    process = run_module("run", *RUN_ARGS, "--results", str(results))
     assert "4 done before, 0 to run" in process.stdout
     assert {name: (runs / name / "result.json").read_bytes() for name in NAMES} == before
     # An interrupted run (a folder without result.json) is deleted and redone; the others are kept as they are.
     redo = runs / f"trpo_{ENV_ID}_s0"
     (redo / "result.json").unlink()
     (redo / "partial.txt").write_text("left by an interrupted run")
-    process = run_script("run.py", *RUN_ARGS, "--results", str(results))
+    process = run_module("run", *RUN_ARGS, "--results", str(results))
     assert "3 done before, 1 to run" in process.stdout
     assert f"removing incomplete trpo_{ENV_ID}_s0" in process.stdout
     assert not (redo / "partial.txt").exists()
@@ -168,8 +165,11 @@ def test_resume(results: Path) -> None:
 
 
 def test_rerunnable_commands() -> None:
-    """Recorded commands become commands to rerun from the repository root: ``python``, relative paths."""
-    analyze = load_analyze()
+    """
+    Recorded commands become commands to rerun from the repository root: ``python``, relative paths. Runner commands
+    of both forms: ``python -m benchmarks.run`` and, in the runs recorded before the benchmarks were a package,
+    ``python benchmarks/run.py``.
+    """
     zoo = (
         "/work/bench-venv/bin/python -m sb3_qprop.zoo train --algo qprop --env Hopper-v5 -n 300000 "
         "-f /work/bench/benchmarks/results_abl/runs/qprop-none_Hopper-v5_s0 --hyperparams 'eta_mode:'\"'\"'none'\"'\"''"
@@ -184,6 +184,9 @@ def test_rerunnable_commands() -> None:
     assert analyze.rerunnable("/usr/bin/python3.11 /repo/benchmarks/run.py --results=/repo/out", "/repo") == (
         "python benchmarks/run.py --results=out"
     )
+    assert analyze.rerunnable("/usr/bin/python3.11 -m benchmarks.run --results=/repo/out", "/repo") == (
+        "python -m benchmarks.run --results=out"
+    )
     runner = "/root/venv/bin/python benchmarks/run.py --seeds 0 --results /tmp/results"  # nothing under a root
     assert analyze.rerunnable(runner) == "python benchmarks/run.py --seeds 0 --results /tmp/results"
     report = f"# Benchmark\n\nRunner commands:\n\n```\n{runner}\n{zoo}\n```\n"
@@ -193,17 +196,7 @@ def test_rerunnable_commands() -> None:
     )
 
 
-def load_run():
-    """:return: benchmarks/run.py as a module"""
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("run_benchmarks", ROOT / "benchmarks" / "run.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_shards_partition_the_grid() -> None:
-    run = load_run()
     grid = [run.RunSpec("trpo", f"Env{i}-v5", seed) for seed in range(3) for i in range(7)]
     shards = [run.shard(grid, k, 4) for k in range(1, 5)]
     assert sorted(r.name for part in shards for r in part) == sorted(r.name for r in grid)
@@ -224,7 +217,6 @@ def test_qprop_ppo_run_names(capsys: pytest.CaptureFixture[str]) -> None:
     """``--algos qprop-ppo``: an algorithm of its own, whose run names no variant of ``qprop`` can take."""
     from sb3_qprop.zoo.fallback import FALLBACKS
 
-    run = load_run()
     assert set(run.QPROP_ALGOS) == set(FALLBACKS)
     args = grid_args(algos=["qprop", "qprop-ppo", "ppo"], variants=["none=eta_mode:'none'"])
     args.variant_algos = ["qprop", "qprop-ppo"]
@@ -254,12 +246,12 @@ def test_record_counts_as_done(tmp_path: Path) -> None:
     """--record copies each result (with its CPU time); a fresh results folder with the same record reruns nothing."""
     record = tmp_path / "record"
     args = [*RUN_ARGS[: RUN_ARGS.index("--variants")], "--algos", "trpo", "--hyperparams", "trpo/n_steps:256"]
-    run_script("run.py", *args, "--results", str(tmp_path / "first"), "--record", str(record))
+    run_module("run", *args, "--results", str(tmp_path / "first"), "--record", str(record))
     recorded = json.loads((record / f"trpo_{ENV_ID}_s0.json").read_text())
     assert recorded["cpu_time_s"] > 0
     steps = recorded["train_log"]["time/total_timesteps"]  # the training tables printed by SB3's logger
     assert len(steps) >= 2 and len(recorded["train_log"]["train/explained_variance"]) == len(steps)
     assert recorded["eval"]["timesteps"] == [500, 1000, 1500]
-    process = run_script("run.py", *args, "--results", str(tmp_path / "second"), "--record", str(record))
+    process = run_module("run", *args, "--results", str(tmp_path / "second"), "--record", str(record))
     assert "1 done before, 0 to run" in process.stdout
     assert not (tmp_path / "second" / "runs" / f"trpo_{ENV_ID}_s0").exists()

@@ -1,10 +1,10 @@
-"""Smoke test of benchmarks/critic.py: every critic option end to end on a tiny Pendulum budget."""
+"""Smoke test of ``python -m benchmarks.critic``: every critic option end to end on a tiny Pendulum budget."""
 
 import json
 import math
 from pathlib import Path
 
-from tests.test_benchmarks_smoke import run_script
+from tests.test_benchmarks_smoke import run_module
 
 OPTIONS = ("paper", "td3-sizes", "td3-twin", "td3")
 DPG_KINDS = ("dpg_batch", "dpg_replay", "dpg_recent")
@@ -26,7 +26,7 @@ def is_cosine(value: float) -> bool:
 
 
 def test_critic_benchmark(tmp_path: Path) -> None:
-    run_script("critic.py", *ARGS, "--output", str(tmp_path))
+    run_module("critic", *ARGS, "--output", str(tmp_path))
     result = json.loads((tmp_path / "critic.json").read_text())
     assert {"command", "complete", "setup", "results", "wall_s", "machine"} <= set(result)
     assert result["complete"] is True
@@ -61,12 +61,13 @@ def test_critic_benchmark(tmp_path: Path) -> None:
 
     markdown = (tmp_path / "critic.md").read_text()
     assert result["command"] in markdown and result["machine"]["cpu"] in markdown
+    assert result["command"].startswith("python -m benchmarks.critic --envs Pendulum-v1 ")
     assert "### Pendulum-v1" in markdown and "## Reading" in markdown
     assert all(f"| {option} | " in markdown for option in OPTIONS)
 
     # a snapshot during training measures without changing the training: the same model at 1600 steps as without it
     twice = tmp_path / "twice"
-    run_script("critic.py", *ARGS, "--options", "paper", "--snapshots", "800", "1600", "--output", str(twice))
+    run_module("critic", *ARGS, "--options", "paper", "--snapshots", "800", "1600", "--output", str(twice))
     snapshots = json.loads((twice / "critic.json").read_text())["results"]["Pendulum-v1"]["paper"]["snapshots"]
     assert list(snapshots) == ["800", "1600"]
     assert 800 <= snapshots["800"]["timesteps"] < snapshots["1600"]["timesteps"]
@@ -77,6 +78,6 @@ def test_critic_benchmark(tmp_path: Path) -> None:
 
     # --from-json rewrites the report from the json alone, identically
     again = tmp_path / "again"
-    run_script("critic.py", "--from-json", str(tmp_path / "critic.json"), "--output", str(again))
+    run_module("critic", "--from-json", str(tmp_path / "critic.json"), "--output", str(again))
     assert (again / "critic.md").read_text() == markdown
     assert not (again / "critic.json").exists()

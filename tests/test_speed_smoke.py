@@ -1,4 +1,4 @@
-"""Smoke test of benchmarks/speed.py: both measurements end to end on a tiny Pendulum budget (no timing asserted)."""
+"""Smoke test of ``benchmarks.speed``: both measurements end to end on a tiny Pendulum budget (no timing asserted)."""
 
 import json
 import math
@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tests.test_benchmarks_smoke import ROOT, run_script
+from tests.test_benchmarks_smoke import ROOT, run_module
 
 ARGS = [
     "--env", "Pendulum-v1",
@@ -18,7 +18,7 @@ ARGS = [
 
 
 def test_speed_benchmark(tmp_path: Path) -> None:
-    run_script("speed.py", *ARGS, "--output", str(tmp_path))
+    run_module("speed", *ARGS, "--output", str(tmp_path))
     result = json.loads((tmp_path / "speed.json").read_text())
     critic, env = result["critic"], result["env_steps"]
 
@@ -48,7 +48,7 @@ def test_speed_benchmark_async_critic(tmp_path: Path) -> None:
     args = ["--env", "Pendulum-v1", "--rounds", "2", "--env-steps", "400", "--n-steps", "200"]
     async_args = ["--async-critic", "--only-async", "--async-configs", "dummy:1", "--start-method", "fork"]
     rows = ["--async-rows", "qprop", "qprop_async", "qprop_async_sb3_forward"]
-    run_script("speed.py", *args, *async_args, *rows, "--startup-methods", "fork", "--output", str(tmp_path))
+    run_module("speed", *args, *async_args, *rows, "--startup-methods", "fork", "--output", str(tmp_path))
     result = json.loads((tmp_path / "speed.json").read_text())
     assert "critic" not in result and "env_steps" not in result
     section = result["async"]
@@ -77,7 +77,7 @@ def test_speed_benchmark_contention(tmp_path: Path) -> None:
     """The ceiling measurement alone: TRPO alone and beside a busy critic process, which is stopped after each round."""
     args = ["--env", "Pendulum-v1", "--rounds", "2", "--env-steps", "400", "--n-steps", "200"]
     contention = ["--contention", "--only-async", "--async-configs", "dummy:1", "--contention-duty", "1.0", "0.5"]
-    run_script("speed.py", *args, *contention, "--output", str(tmp_path))
+    run_module("speed", *args, *contention, "--output", str(tmp_path))
     result = json.loads((tmp_path / "speed.json").read_text())
     assert "async" not in result and "critic" not in result
     (config,) = result["contention"]["configs"]
@@ -91,7 +91,7 @@ def test_speed_benchmark_contention(tmp_path: Path) -> None:
 
 def test_speed_benchmark_rejects_bad_duty(tmp_path: Path) -> None:
     """A duty outside (0, 1] is refused by the parser, before anything is measured or written."""
-    command = [sys.executable, str(ROOT / "benchmarks" / "speed.py"), "--contention", "--only-async"]
+    command = [sys.executable, "-m", "benchmarks.speed", "--contention", "--only-async"]
     process = subprocess.run(
         [*command, "--contention-duty", "0", "--output", str(tmp_path / "out")], capture_output=True, text=True, cwd=ROOT
     )

@@ -1,5 +1,5 @@
 """
-Tests of benchmarks/table1.py, the Table 1 report, on synthetic record files with known eval curves: summary.csv's
+Tests of ``benchmarks.table1``, the Table 1 report, on synthetic record files with known eval curves: summary.csv's
 values, the merge of record folders (and the refusal of a run with different results in two of them), the report.
 Fast: no training.
 """
@@ -7,19 +7,15 @@ Fast: no training.
 import csv
 import json
 import re
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from benchmarks import table1
+from benchmarks.common import load_results
 from tests.test_analyze import make_result
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))  # table1.py imports its siblings analyze.py and run.py
-
-import table1  # noqa: E402
 
 EVAL_STEPS = list(range(100, 1001, 100))  # make_result's budget 1000, an evaluation every 100 steps
 #: Known eval curves (one return per evaluation) of the synthetic runs, by (method, env, seed).
@@ -136,19 +132,19 @@ def test_merge_refuses_conflicting_duplicates(tmp_path: Path) -> None:
     changed = {**record, "wall_time_s": 999.0}
     first = write_records(tmp_path / "a", [record, make_record("ppo", "Hopper-v5", 0)])
     second = write_records(tmp_path / "b", [record])
-    merged = table1.analyze.load_results([first, second])
+    merged = load_results([first, second])
     assert [r["name"] for r in merged] == ["ppo_Hopper-v5_s0", "trpo_Hopper-v5_s0"]
     # A results folder of run.py (runs/<name>/result.json, indented) holds the same run as its compact record.
     (tmp_path / "results" / "runs" / record["name"]).mkdir(parents=True)
     (tmp_path / "results" / "runs" / record["name"] / "result.json").write_text(json.dumps(record, indent=1))
-    assert len(table1.analyze.load_results([first, tmp_path / "results"])) == 2
+    assert len(load_results([first, tmp_path / "results"])) == 2
     write_records(tmp_path / "c", [changed])
     with pytest.raises(ValueError, match="trpo_Hopper-v5_s0 has different results in"):
-        table1.analyze.load_results([first, tmp_path / "c"])
+        load_results([first, tmp_path / "c"])
     (tmp_path / "d").mkdir()
     (tmp_path / "d" / "aggregate.json").write_text('{"envs": []}')  # e.g. the report's folder given by mistake
     with pytest.raises(ValueError, match=r"aggregate\.json is not a result\.json of run\.py"):
-        table1.analyze.load_results([tmp_path / "d"])
+        load_results([tmp_path / "d"])
     with pytest.raises(SystemExit, match="different results"):
         table1.main(["--records", str(first), str(tmp_path / "c"), "--report", str(tmp_path / "r.md"), "--out", str(tmp_path)])
 

@@ -1,12 +1,8 @@
-"""benchmarks/train_log.py reads SB3's printed logger tables back."""
+"""``benchmarks.train_log`` reads SB3's printed logger tables back."""
 
 import math
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-from train_log import markdown, parse_tables, summarize_parts
+from benchmarks.train_log import markdown, parse_tables, summarize_parts
 
 LOG = """Using cpu device
 ---------------------------------

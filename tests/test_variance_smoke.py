@@ -1,6 +1,5 @@
-"""Smoke test of benchmarks/variance.py: the gradient-variance benchmark end to end on a tiny Pendulum budget."""
+"""Smoke test of ``python -m benchmarks.variance``: the gradient-variance benchmark end to end on a tiny Pendulum budget."""
 
-import importlib.util
 import json
 import math
 import os
@@ -11,7 +10,9 @@ from pathlib import Path
 import numpy as np
 import torch as th
 
-ROOT = Path(__file__).resolve().parents[1]
+from benchmarks import variance
+from benchmarks.common import ROOT
+
 ESTIMATORS = ("none", "standard", "conservative", "aggressive", "optimal")
 BATCH_SIZES = (200, 400)
 ARGS = [
@@ -48,7 +49,7 @@ ROW_KEYS = {
 def test_variance_benchmark(tmp_path: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     process = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "variance.py"), *ARGS, "--output", str(tmp_path)],
+        [sys.executable, "-m", "benchmarks.variance", *ARGS, "--output", str(tmp_path)],
         capture_output=True,
         text=True,
         env=env,
@@ -117,7 +118,7 @@ def test_variance_benchmark(tmp_path: Path) -> None:
     assert "| B | estimator | total variance |" in markdown
     assert "## Level of eta* (eta_mode='optimal'): gradient or advantage" in markdown
     assert "### QuadraticBandit with a fitted critic" in markdown
-    assert result["command"] in markdown
+    assert result["command"] in markdown and result["command"].startswith("python -m benchmarks.variance --env Pendulum-v1 ")
     assert result["machine"]["cpu"] in markdown
 
     # --from-json rewrites the report from the json alone, identically
@@ -125,7 +126,8 @@ def test_variance_benchmark(tmp_path: Path) -> None:
     process = subprocess.run(
         [
             sys.executable,
-            str(ROOT / "benchmarks" / "variance.py"),
+            "-m",
+            "benchmarks.variance",
             "--from-json",
             str(tmp_path / "variance.json"),
             "--output",
@@ -144,7 +146,7 @@ def test_variance_benchmark(tmp_path: Path) -> None:
 
 def check_level_summary(summary: dict, n_batches: int) -> None:
     """The level section of one batch size: the linearity held, the etas are in [0, 1], eta_emp is the minimum."""
-    assert set(summary["rows"]) == set(load_variance_module().ETA_CHOICES)
+    assert set(summary["rows"]) == set(variance.ETA_CHOICES)
     assert {"none", "standard", "eta_emp", "advantage, per fold", "gradient, per fold"} <= set(summary["rows"])
     # the script stops above 1e-4; float32 rounding is far below
     assert all(error < 1e-4 for error in summary["identity_max_error"].values()), summary["identity_max_error"]
@@ -167,20 +169,10 @@ def check_level_summary(summary: dict, n_batches: int) -> None:
     assert summary["score_s_median"] > 0
 
 
-def load_variance_module():
-    """:return: benchmarks/variance.py as a module"""
-    sys.path.insert(0, str(ROOT / "benchmarks"))  # the scripts import their sibling machine.py
-    spec = importlib.util.spec_from_file_location("variance", ROOT / "benchmarks" / "variance.py")
-    variance = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(variance)
-    return variance
-
-
 def test_squared_score_norms() -> None:
     """torch.func's per-sample |grad log pi(a|s)|^2 equals one autograd call per sample."""
     from sb3_qprop import QProp
 
-    variance = load_variance_module()
     model = QProp("MlpPolicy", "Pendulum-v1", n_steps=64, policy_kwargs=dict(net_arch=dict(pi=[8], vf=[8])), seed=0)
     with th.no_grad():
         model.policy.log_std.fill_(-0.5)
@@ -195,7 +187,6 @@ def test_squared_score_norms() -> None:
 
 def test_bootstrap_variance_ratios() -> None:
     """The Gram-matrix shortcut gives the total variance of the resampled batches computed directly."""
-    variance = load_variance_module()
     rng = np.random.default_rng(0)
     estimates = {"none": rng.normal(size=(7, 5)), "standard": 0.5 * rng.normal(size=(7, 5)) + 3.0}
     ratios = variance.bootstrap_variance_ratios(estimates, 4, np.random.default_rng(1))
