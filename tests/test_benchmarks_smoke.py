@@ -4,6 +4,7 @@ import argparse
 import csv
 import json
 import os
+import re
 import shlex
 import subprocess
 import sys
@@ -13,7 +14,7 @@ from typing import Any
 import pytest
 
 from benchmarks import analyze, run
-from benchmarks.common import ROOT
+from benchmarks.common import ROOT, read_json
 
 ENV_ID = "Pendulum-v1"
 # 1500 steps of Pendulum-v1 (three evaluations of 2 episodes), with small batches: QProp and TRPO 256 steps per env
@@ -255,3 +256,47 @@ def test_record_counts_as_done(tmp_path: Path) -> None:
     process = run_module("run", *args, "--results", str(tmp_path / "second"), "--record", str(record))
     assert "1 done before, 0 to run" in process.stdout
     assert not (tmp_path / "second" / "runs" / f"trpo_{ENV_ID}_s0").exists()
+
+
+def documented_run_commands() -> list[list[str]]:
+    """
+    :return: the arguments of the ``python -m benchmarks.run`` commands in the bash blocks of the benchmark pages
+        (docs/benchmarks/*.md), continuation lines joined and the page's shell variables (``NAME="..."``) expanded
+    """
+    commands = []
+    for page in sorted((ROOT / "docs" / "benchmarks").glob("*.md")):
+        text = page.read_text()
+        variables = {name: " ".join(value.split()) for name, value in re.findall(r"\b([A-Z]\w*)=\"([^\"]*)\"", text)}
+        for block in re.findall(r"```bash\n(.*?)```", text, flags=re.DOTALL):
+            for line in block.replace("\\\n", " ").splitlines():
+                if line.startswith("python -m benchmarks.run "):
+                    for name in sorted(variables, key=len, reverse=True):
+                        line = line.replace(f"${name}", variables[name])
+                    commands.append(shlex.split(line, comments=True)[3:])
+    return commands
+
+
+def test_recorded_runs_count_as_done(tmp_path: Path) -> None:
+    """
+    The runs recorded under docs/benchmarks/*/runs*/ (most of them by ``python benchmarks/run.py``, before the
+    benchmarks were a package) are done for the documented ``python -m benchmarks.run`` commands that record there:
+    every record of such a folder is found for a run of a command's grid, with the command's settings.
+    """
+    covered: dict[Path, set[str]] = {}
+    for words in documented_run_commands():
+        args = run.build_parser().parse_args([*words, "--results", str(tmp_path)])  # only the records count
+        if args.record is None or not (ROOT / args.record).is_dir():
+            continue
+        record = ROOT / args.record
+        covered.setdefault(record, set())
+        for spec in run.build_grid(args):
+            kept = run.kept_result(tmp_path / "runs" / spec.name, record)
+            if kept is not None:
+                assert run.check_existing(spec, kept, args) == {}, spec.name
+                assert read_json(kept)["name"] == spec.name
+                covered[record].add(spec.name)
+    assert {ROOT / "docs/benchmarks/optimal_eta/runs", ROOT / "docs/benchmarks/table1/runs"} <= set(covered)
+    for record, names in covered.items():
+        assert names == {path.stem for path in record.glob("*.json")}, record
+    legacy = [r for r in map(read_json, (ROOT / "docs/benchmarks/optimal_eta/runs").glob("*.json")) if r["runner_command"]]
+    assert any("benchmarks/run.py" in shlex.split(r["runner_command"])[1] for r in legacy)  # the old form is among them
