@@ -13,7 +13,7 @@ go), :meth:`~CriticRunner.before_policy_step` (the critic that the policy step w
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -45,20 +45,23 @@ class CriticRound(NamedTuple):
 
 class RoundReport(NamedTuple):
     """
-    A round that ended: its steps, mean loss and mean Q_w(s, a) after it; for a round in the critic process also the
-    seconds the main process waited for it, its seconds in the critic process, and the process's start-up seconds.
+    A round that ended: its gradient steps, and the values to log (``train/qf_loss``, the mean critic loss over the
+    steps, and ``train/q_mean``, the mean Q_w(s, a) after it; for a round in the critic process also
+    ``train/critic_wait_time``, the seconds the main process waited for it, and ``train/critic_round_time``, its seconds
+    in the critic process).
     """
 
     steps: int
-    loss: float
-    q_mean: float
-    wait_seconds: float | None = None
-    round_seconds: float | None = None
-    startup_seconds: float | None = None
+    logs: dict[str, float]
 
 
 #: plans the round that is due now, or returns None where none is
 RoundPlan = Callable[[], CriticRound | None]
+
+
+def new_round_stats() -> dict[str, Any]:
+    """:return: zero timings of the critic process's rounds: rounds, seconds waited for them, their seconds, start-up"""
+    return {"rounds": 0, "wait_seconds": 0.0, "round_seconds": 0.0, "startup_seconds": None}
 
 
 class CriticRunner(ABC):
@@ -66,7 +69,10 @@ class CriticRunner(ABC):
 
     @abstractmethod
     def transitions_buffer(self, replay_buffer: ReplayBuffer) -> ReplayBuffer | StagedTransitions:
-        """:return: where the transitions being collected go (``add`` is all that is called on it)"""
+        """
+        :param replay_buffer: the model's replay buffer
+        :return: where the transitions being collected go (``add`` is all that is called on it)
+        """
 
     @abstractmethod
     def before_policy_step(self, replay_buffer: ReplayBuffer, plan: RoundPlan) -> RoundReport | None:
@@ -74,12 +80,18 @@ class CriticRunner(ABC):
         Make the critic of this iteration's policy step ready: every collected transition is in ``replay_buffer``
         afterwards, and a round that trained the critic meanwhile has been adopted.
 
+        :param replay_buffer: the model's replay buffer
+        :param plan: plans the round that is due (on the buffer with this batch), if a runner trains one here
         :return: the round that ended here, if one did
         """
 
     @abstractmethod
     def after_policy_step(self, plan: RoundPlan) -> None:
-        """Called after the policy step (with the updated actor), before the next batch is collected."""
+        """
+        Called after the policy step (with the updated actor), before the next batch is collected.
+
+        :param plan: plans the round that is due, if a runner starts one here
+        """
 
     @abstractmethod
     def finish(self) -> RoundReport | None:
@@ -87,7 +99,11 @@ class CriticRunner(ABC):
 
     @abstractmethod
     def close(self, replay_buffer: ReplayBuffer | None) -> None:
-        """Stop what runs (a running round is given up), and put every held-back transition into ``replay_buffer``."""
+        """
+        Stop what runs (a running round is given up), and put every held-back transition into ``replay_buffer``.
+
+        :param replay_buffer: the model's replay buffer (None: there is none to put them in)
+        """
 
 
 class SynchronousCritic(CriticRunner):
@@ -101,7 +117,7 @@ class SynchronousCritic(CriticRunner):
         if critic_round is None:
             return None
         loss, q_mean = run_round(critic_round)
-        return RoundReport(critic_round.gradient_steps, loss, q_mean)
+        return RoundReport(critic_round.gradient_steps, {"train/qf_loss": loss, "train/q_mean": q_mean})
 
     def after_policy_step(self, plan: RoundPlan) -> None:
         pass
@@ -141,10 +157,13 @@ class AsynchronousCritic(CriticRunner):
     rounds.
 
     :param start_method: the critic process's multiprocessing start method
+    :param stats: where the timings of the rounds add up (``new_round_stats()``; kept by the caller across runners)
     """
 
-    def __init__(self, start_method: str):
+    def __init__(self, start_method: str, stats: dict[str, Any] | None = None):
         self.start_method = start_method
+        #: the timings of the rounds: rounds, seconds waited for them, their seconds, the process's start-up seconds
+        self.stats = new_round_stats() if stats is None else stats
         #: the critic process, from the first round on
         self.process: CriticProcess | None = None
         #: the transitions held back while a round reads the replay buffer
@@ -194,11 +213,24 @@ class AsynchronousCritic(CriticRunner):
         if process is None or not process.busy or critic_round is None:
             return None
         start = time.perf_counter()
-        result = process.wait()
+        try:
+            result = process.wait()
+        finally:
+            self._round = None  # ended, with its result or its error
         wait_seconds = time.perf_counter() - start
         process.adopt(critic_round.policy, critic_round.optimizer)
-        self._round = None
-        return RoundReport(result.steps, result.loss, result.q_mean, wait_seconds, result.seconds, process.startup_seconds)
+        self.stats["rounds"] += 1
+        self.stats["wait_seconds"] += wait_seconds
+        self.stats["round_seconds"] += result.seconds
+        if process.startup_seconds is not None:
+            self.stats["startup_seconds"] = process.startup_seconds
+        logs = {
+            "train/qf_loss": result.loss,
+            "train/q_mean": result.q_mean,
+            "train/critic_wait_time": wait_seconds,
+            "train/critic_round_time": result.seconds,
+        }
+        return RoundReport(result.steps, logs)
 
     def close(self, replay_buffer: ReplayBuffer | None) -> None:
         """Stop the critic process (terminating a running round) and wait until it is gone; then flush the held-back

@@ -29,12 +29,20 @@ AUTO_NU_FISHER_STATES = 1024
 
 
 class NuRule(ABC):
-    """How nu is chosen each iteration."""
+    """
+    How nu is chosen each iteration.
+
+    :param moments: the running moments of an earlier ``"auto"`` (kept by every rule, so that a return to ``"auto"``
+        continues them), or None
+    """
 
     #: whether the off-policy term is used at all (False: no replay state is drawn, nu = 0)
     draws_replay_states: bool = True
     #: the time segments of the batch (and groups of replay states) the rule needs the gradients of
     n_segments: int = 1
+
+    def __init__(self, moments: RunningMean | None = None):
+        self.moments = moments
 
     @abstractmethod
     def __call__(
@@ -57,7 +65,7 @@ def _log_off_policy_share(logger: Logger, nu: float, g_on: th.Tensor, g_off: th.
 
 
 class ZeroNu(NuRule):
-    """nu = 0: Q-Prop's estimator, nothing is drawn from the replay buffer."""
+    """nu = 0: Q-Prop's estimator, nothing is drawn from the replay buffer (the algorithm does not call the rule)."""
 
     draws_replay_states = False
 
@@ -68,9 +76,15 @@ class ZeroNu(NuRule):
 
 
 class FixedNu(NuRule):
-    """A fixed nu in (0, 1]."""
+    """
+    A fixed nu in (0, 1].
 
-    def __init__(self, nu: float):
+    :param nu: the weight
+    :param moments: see :class:`NuRule`
+    """
+
+    def __init__(self, nu: float, moments: RunningMean | None = None):
+        super().__init__(moments)
         self.nu = float(nu)
 
     def __call__(
@@ -88,17 +102,18 @@ class AutoNu(NuRule):
 
     :param horizon: H, the iterations over which the bias of the off-policy term is assumed to add up
     :param metric: ``"euclidean"`` (parameter space) or ``"fisher"`` (the inverse Fisher's inner product)
-    :param moments: the running moments to continue from (a saved model's), or None to start afresh
+    :param moments: the running moments to continue from (an earlier "auto"'s), or None to start afresh
     """
 
     n_segments = AUTO_NU_SEGMENTS
+    moments: RunningMean
 
     def __init__(self, horizon: float, metric: str, moments: RunningMean | None = None):
         if metric not in NU_METRICS:
             raise ValueError(f"Unknown nu metric {metric!r}, expected one of {NU_METRICS}")
+        super().__init__(RunningMean(AUTO_NU_DECAY) if moments is None else moments)
         self.horizon = horizon
         self.metric = metric
-        self.moments = RunningMean(AUTO_NU_DECAY) if moments is None else moments
 
     def __call__(
         self, on_policy: th.Tensor, off_policy: th.Tensor, dual: Callable[[th.Tensor], th.Tensor], logger: Logger
@@ -137,10 +152,10 @@ def make_nu_rule(nu: float | str, horizon: float, metric: str, previous: NuRule 
     :param nu: a weight in [0, 1], or ``"auto"``
     :param horizon: ``nu_horizon``, for ``"auto"``
     :param metric: the metric of ``"auto"`` (already resolved: ``"euclidean"`` or ``"fisher"``)
-    :param previous: the rule this one replaces (a loaded model's): ``"auto"`` continues its running moments
+    :param previous: the rule this one replaces (last iteration's, or a loaded model's): its running moments carry over
     :return: the rule
     """
+    moments = previous.moments if previous is not None else None
     if nu == "auto":
-        moments = previous.moments if isinstance(previous, AutoNu) else None
         return AutoNu(horizon, metric, moments)
-    return ZeroNu() if nu == 0 else FixedNu(float(nu))
+    return ZeroNu(moments) if nu == 0 else FixedNu(float(nu), moments)

@@ -1,18 +1,21 @@
 """The checks of QProp's hyperparameters, which run before anything is built (a bad one raises a ValueError)."""
 
 import multiprocessing
-from typing import Any
+from typing import TYPE_CHECKING
 
 from sb3_qprop.common.async_critic import START_METHODS
 from sb3_qprop.common.control_variate import ETA_MODES, OPTIMAL_ETA_FOLDS
 from sb3_qprop.common.nu import AUTO_NU_SEGMENTS, NU_METRICS
 from sb3_qprop.common.utils import is_count, is_number, is_weight
 
+if TYPE_CHECKING:
+    from sb3_qprop.qprop.qprop import QProp
+
 POLICY_UPDATES = ("trpo", "adam", "ppo")
 ANALYTIC_SCALINGS = ("consistent", "original")
 
 
-def check_hyperparameters(model: Any) -> None:
+def check_hyperparameters(model: "QProp") -> None:
     """
     Raise a ValueError naming the first bad hyperparameter of ``model`` (a ``QProp`` whose hyperparameters are set
     and nothing else yet: the checks run before the env or any network is built).
@@ -111,7 +114,7 @@ def check_hyperparameters(model: Any) -> None:
         )
 
 
-def check_batch_size(model: Any, n_envs: int) -> None:
+def check_batch_size(model: "QProp", n_envs: int) -> None:
     """Raise a ValueError where the batch (``n_steps * n_envs`` samples) is too small for the options that split it."""
     n_samples = model.n_steps * n_envs
     if model.normalize_advantage and n_samples < 2:

@@ -39,6 +39,7 @@ from sb3_qprop.common.critic_runner import (
     CriticRunner,
     RoundReport,
     SynchronousCritic,
+    new_round_stats,
     run_round,
 )
 from sb3_qprop.common.critic_training import CriticSettings
@@ -211,7 +212,7 @@ class QProp(OnPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        # QProp's hyperparameters, checked by _check_hyperparameters() before the env or any network is built.
+        # QProp's hyperparameters, checked by check_hyperparameters() before the env or any network is built.
         # n_steps, gamma and gae_lambda are checked too; OnPolicyAlgorithm sets them again to the same values.
         self.n_steps = n_steps
         self.batch_size = batch_size
@@ -294,7 +295,7 @@ class QProp(OnPolicyAlgorithm):
         # where the critic trains: in this process, or (inside learn() with async_critic) in its own; the timings of
         # the rounds in the critic process
         self._critic_runner: CriticRunner = SynchronousCritic()
-        self._async_critic_stats = _new_async_critic_stats()
+        self._async_critic_stats = new_round_stats()
         if self.env is not None:
             check_batch_size(self, self.env.num_envs)
 
@@ -467,26 +468,31 @@ class QProp(OnPolicyAlgorithm):
         If the loss or the parameters are not finite at the end of the round, it raises a ValueError and leaves the
         critic, its target and its optimizer as they were before the round.
 
+        :param gradient_steps: the critic's gradient steps
         :return: mean critic loss over the steps, and mean Q_w(s, a) over the last chunk after training
         """
         if self.replay_buffer is None:
             raise ValueError("train_critic needs a replay buffer: train the model first (or load a replay buffer)")
-        loss, q_mean = run_round(self._critic_round(gradient_steps))  # type: ignore[arg-type]
+        loss, q_mean = run_round(self._critic_round(gradient_steps))
         self._n_qf_updates += gradient_steps
         return loss, q_mean
 
-    def _critic_round(self, gradient_steps: int | None = None) -> CriticRound | None:
+    def _due_critic_round(self) -> CriticRound | None:
         """
-        :param gradient_steps: the round's steps; None: this iteration's, ``round(qf_updates_ratio * n_steps * n_envs)``,
-            once the replay buffer holds ``learning_starts`` transitions (and a minibatch)
-        :return: the critic round, or None where none is due
+        :return: this iteration's critic round, ``round(qf_updates_ratio * n_steps * n_envs)`` steps, once the replay
+            buffer holds ``learning_starts`` transitions (and a minibatch); None before, or with no steps
         """
         assert self.replay_buffer is not None
-        if gradient_steps is None:
-            gradient_steps = round(self.qf_updates_ratio * self.n_steps * self.n_envs)
-            filled = self.replay_buffer.size() * self.n_envs >= max(self.learning_starts, self.qf_batch_size)
-            if gradient_steps == 0 or not filled:
-                return None
+        gradient_steps = round(self.qf_updates_ratio * self.n_steps * self.n_envs)
+        filled = self.replay_buffer.size() * self.n_envs >= max(self.learning_starts, self.qf_batch_size)
+        return self._critic_round(gradient_steps) if gradient_steps > 0 and filled else None
+
+    def _critic_round(self, gradient_steps: int) -> CriticRound:
+        """
+        :param gradient_steps: the round's steps
+        :return: a critic round of the model's critic, on its replay buffer as it is now
+        """
+        assert self.replay_buffer is not None
         return CriticRound(
             self.policy,
             self.qf_optimizer,
@@ -511,24 +517,18 @@ class QProp(OnPolicyAlgorithm):
         )
 
     def _record_critic_round(self, report: RoundReport | None, log: bool) -> None:
-        """Count the steps of a round that ended (if one did) and, with ``log``, record its loss (and timings)."""
+        """
+        Count the steps of a critic round that ended and record what it reports.
+
+        :param report: the round's report (None: no round ended)
+        :param log: record its values in the logger (its loss, mean Q and, from the critic process, its timings)
+        """
         if report is None:
             return
         self._n_qf_updates += report.steps
-        in_process = report.wait_seconds is not None  # a round of the critic process
-        if in_process:
-            stats = self._async_critic_stats
-            stats["rounds"] += 1
-            stats["wait_seconds"] += report.wait_seconds
-            stats["round_seconds"] += report.round_seconds
-            if report.startup_seconds is not None:
-                stats["startup_seconds"] = report.startup_seconds
         if log:
-            self.logger.record("train/qf_loss", report.loss)
-            self.logger.record("train/q_mean", report.q_mean)
-            if in_process:
-                self.logger.record("train/critic_wait_time", report.wait_seconds)
-                self.logger.record("train/critic_round_time", report.round_seconds)
+            for key, value in report.logs.items():
+                self.logger.record(key, value)
 
     def _use_fused_critic(self) -> bool:
         """
@@ -555,6 +555,9 @@ class QProp(OnPolicyAlgorithm):
         """
         The batch with A_bar (Eq. 8) from the current critic and eta (Section 3.2; for ``"optimal"`` cross-fitted over
         ``OPTIMAL_ETA_FOLDS`` contiguous folds of the batch, which must then be in time order, :meth:`_time_ordered`).
+
+        :param rollout_data: the batch from the rollout buffer
+        :param eta_mode: the control variate (``"none"``: A_bar = 0 and eta = 0)
         """
         observations, actions, advantages = rollout_data.observations, rollout_data.actions, rollout_data.advantages
         with th.no_grad():
@@ -612,6 +615,12 @@ class QProp(OnPolicyAlgorithm):
         out of both. The Fisher metric's F is that of the trust-region step, estimated on ``AUTO_NU_FISHER_STATES``
         evenly spaced states of each set whose KL the step bounds (the batch, and the replay states with
         ``replay_trust_region``).
+
+        :param rule: the nu rule of this iteration
+        :param surrogate: the surrogate of the batch (its on-policy part, with nu = 0)
+        :param replay_observations: the replay states of this iteration
+        :param actor_params: the actor's parameters (the gradients' coordinates)
+        :return: nu
         """
         # the coordinates that nu weighs: all of the actor's, or without the log-std (interpolate_log_std=False)
         weighed = th.cat(
@@ -637,10 +646,14 @@ class QProp(OnPolicyAlgorithm):
 
         return rule(th.stack(on_policy), th.stack(off_policy), dual, self.logger)
 
-    def _surrogate(self, eta_mode: str) -> tuple[PolicyBatch, Surrogate]:
+    def _batch_and_surrogate(self, eta_mode: str) -> tuple[PolicyBatch, Surrogate]:
         """
         The batch of this iteration with its control variate, and the surrogate on it: with the off-policy term (Eq. 17)
-        once the critic is trained and the nu rule draws replay states, from the batches before this one.
+        once the critic is trained and the nu rule draws replay states, from the batches before this one. Chooses this
+        iteration's nu (``_last_nu``) by the rule of the hyperparameters as they are now (``_nu_rule``).
+
+        :param eta_mode: the control variate of this iteration (``"none"`` until the critic has trained)
+        :return: the batch, and the surrogate with its nu and replay states
         """
         # the nu rule of the hyperparameters as they are now (nu="auto" continues its running moments);
         # nu_metric=None: the metric of the policy step (the Fisher's for the trust region)
@@ -673,6 +686,7 @@ class QProp(OnPolicyAlgorithm):
 
     def _policy_step(self) -> PolicyStep:
         """:return: the policy step of this iteration (``policy_update``), with the hyperparameters as they are now"""
+        # target_kl is None with "ppo" only (check_hyperparameters)
         if self.policy_update == "trpo":
             return TrustRegionStep(
                 self.target_kl,  # type: ignore[arg-type]
@@ -692,7 +706,7 @@ class QProp(OnPolicyAlgorithm):
             self.clip_range(self._current_progress_remaining),  # type: ignore[operator]
             self.ent_coef,
             self.vf_coef,
-            self.max_grad_norm,  # type: ignore[arg-type]
+            self.max_grad_norm,
             self.target_kl,
             self.normalize_advantage,
             self.analytic_scaling == "consistent",
@@ -725,17 +739,18 @@ class QProp(OnPolicyAlgorithm):
         policy step, on the buffer with this batch and with the updated actor.
         """
         assert self.replay_buffer is not None
+        check_hyperparameters(self)  # as they are now (a script may have changed one): before anything changes
         self.policy.set_training_mode(False)
         policy_step = self._policy_step()
         self._update_learning_rate([self.policy.optimizer, *policy_step.scheduled_optimizers])
 
         # 1. The critic first, so that A_bar and the analytic term come from the same Q_w (docs: "What differs...").
-        report = self._critic_runner.before_policy_step(self.replay_buffer, self._critic_round)
+        report = self._critic_runner.before_policy_step(self.replay_buffer, self._due_critic_round)
         self._record_critic_round(report, log=True)
 
         # 2. The control variate on the batch, and nu.
         eta_mode = self.eta_mode if self._n_qf_updates > 0 else "none"  # off until the critic has trained
-        batch, surrogate = self._surrogate(eta_mode)
+        batch, surrogate = self._batch_and_surrogate(eta_mode)
 
         # 3. The policy step on the surrogate.
         replay_observations = surrogate.replay_observations
@@ -754,7 +769,7 @@ class QProp(OnPolicyAlgorithm):
             with th.no_grad():
                 new_replay_distribution = self.policy.get_distribution(replay_observations)  # type: ignore[arg-type]
                 kl_replay = kl_divergence(new_replay_distribution, old_replay_distribution).mean().item()
-        self._critic_runner.after_policy_step(self._critic_round)  # a round in the critic process starts here
+        self._critic_runner.after_policy_step(self._due_critic_round)  # a round in the critic process starts here
 
         # 4. The value function V_phi, in train mode (PPO's step has fitted it in its loss).
         self.policy.set_training_mode(True)
@@ -773,7 +788,15 @@ class QProp(OnPolicyAlgorithm):
         kl_replay: float | None,
         value_losses: list[float] | None,
     ) -> None:
-        """Record the iteration's diagnostics: the control variate's (Eq. 11), nu's, the step's KLs, V_phi's."""
+        """
+        Record the iteration's diagnostics: the control variate's (Eq. 11), nu's, the step's KLs, V_phi's.
+
+        :param batch: the batch, with A_hat, A_bar and eta
+        :param eta_mode: the control variate of the iteration
+        :param kl_div: the step's KL on the batch states
+        :param kl_replay: the step's KL on the replay states (None without them)
+        :param value_losses: V_phi's minibatch losses (None where the policy step fitted V_phi)
+        """
         stats = control_variate_stats(batch.advantages, batch.taylor_advantages, batch.eta)
         if eta_mode == "optimal":
             eta = batch.eta
@@ -940,17 +963,12 @@ class QProp(OnPolicyAlgorithm):
         except ValueError:
             self.replay_buffer = replay_buffer
             raise
-        self._critic_runner = AsynchronousCritic(self.async_critic_start_method)
+        self._critic_runner = AsynchronousCritic(self.async_critic_start_method, self._async_critic_stats)
         try:
             return learn()
         finally:
             runner, self._critic_runner = self._critic_runner, SynchronousCritic()
             runner.close(self.replay_buffer)  # a batch cut short (a callback stopped learn(), an error) joins the buffer
-
-
-def _new_async_critic_stats() -> dict[str, Any]:
-    """:return: the timings of async_critic's rounds: rounds, seconds waited for them, their seconds, process start-up"""
-    return {"rounds": 0, "wait_seconds": 0.0, "round_seconds": 0.0, "startup_seconds": None}
 
 
 def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
