@@ -77,7 +77,9 @@ from benchmarks.variance import cosine, flatten, freeze, parameter_snapshot
 from sb3_qprop import QProp
 from sb3_qprop.common.control_variate import control_variate_stats
 from sb3_qprop.common.critic import td_target
-from sb3_qprop.qprop.qprop import _flat_gradient
+from sb3_qprop.common.critic_training import target_policy_noise
+from sb3_qprop.common.surrogate import off_policy_objective
+from sb3_qprop.common.utils import flat_gradient
 
 _TD3_SIZES: dict[str, Any] = {
     "policy_kwargs": {"qf_net_arch": [256, 256], "qf_action_layer": 0},
@@ -155,7 +157,7 @@ def deterministic_gradients(model: QProp, observations: th.Tensor, n_groups: int
     actor_params = [param for _, param in model.policy.actor_named_parameters()]
     return np.stack(
         [
-            _flat_gradient(model._off_policy_objective(group, 1.0), actor_params).double().numpy()
+            flat_gradient(off_policy_objective(model.policy, group, 1.0), actor_params).double().numpy()
             for group in observations.tensor_split(n_groups)
         ]
     )
@@ -170,12 +172,12 @@ def replay_critic_statistics(model: QProp, n_states: int, n_groups: int) -> tupl
         target the option trains on, r + gamma (1 - done) min_i Q_target_i(s', mu(s') [+ smoothing noise])
     """
     assert model.replay_buffer is not None
-    data = model.replay_buffer.sample(n_groups * (n_states // n_groups), env=model._vec_normalize_env)
+    data = model.replay_buffer.sample(n_groups * (n_states // n_groups), env=model.get_vec_normalize_env())
     observations, next_observations = data.observations.float(), data.next_observations.float()
     with th.no_grad():
         next_actions = model.policy.mean_actions(next_observations)
         if model.target_policy_noise > 0:
-            next_actions = next_actions + model._target_policy_noise(next_actions)
+            next_actions = next_actions + target_policy_noise(next_actions, model.critic_settings())
         not_done_discounts = model.gamma * (1.0 - data.dones)
         target_q = td_target(
             model.policy.q_target_networks(), data.rewards, next_observations, next_actions, not_done_discounts
@@ -206,7 +208,7 @@ def reference_batches(model: QProp, total_steps: int) -> dict[str, Any]:
         gae.append(flatten(model.estimate_policy_gradient("none", nu=0.0)))
         data = next(model.rollout_buffer.get(batch_size=None))
         dpg.append(deterministic_gradients(model, data.observations)[0])
-        _, _, _, taylor = model._policy_batch(data.observations, data.actions, data.advantages, "standard")
+        taylor = model.policy.taylor_advantage(data.observations, data.actions)
         correlations.append(control_variate_stats(data.advantages, taylor, th.ones_like(taylor)).correlation)
         advantages.append(data.advantages)
         taylor_advantages.append(taylor.detach())
@@ -281,10 +283,10 @@ def measure(model: QProp, env_id: str, seed: int, args: argparse.Namespace) -> d
     snapshot = parameter_snapshot(copy)
     batches = reference_batches(copy, args.reference_steps)
     replay_dpg, replay = replay_critic_statistics(copy, args.replay_states, args.replay_groups)
-    # as the nu > 0 term draws them: QProp._replay_observations from the newest recent_window transitions
+    # as the nu > 0 term draws them: QProp.sample_replay_observations from the newest recent_window transitions
     copy.off_policy_batch_size = args.replay_groups * (args.replay_states // args.replay_groups)
     copy.off_policy_window = args.recent_window
-    recent_dpg = deterministic_gradients(copy, copy._replay_observations(), args.replay_groups)
+    recent_dpg = deterministic_gradients(copy, copy.sample_replay_observations(), args.replay_groups)
     frozen_check = bool(np.array_equal(snapshot, parameter_snapshot(copy)))
 
     gae, mask = batches["gae"], mean_network_mask(copy)
@@ -320,7 +322,7 @@ def measure(model: QProp, env_id: str, seed: int, args: argparse.Namespace) -> d
             "last_iteration_qf_loss": logged.get("train/qf_loss"),
             "last_iteration_q_mean": logged.get("train/q_mean"),
         },
-        "n_qf_updates": copy._n_qf_updates,
+        "n_qf_updates": copy.n_qf_updates,
         "frozen_check": frozen_check,
     }
 

@@ -1,6 +1,6 @@
 """
 Profile the critic update with torch.profiler: the SB3-style update of ``benchmarks.speed`` next to QProp's
-``_train_critic``. From the repository root::
+``train_critic``. From the repository root::
 
     python -m benchmarks.profile_critic [--env Hopper-v5] [--updates 500]
 
@@ -29,7 +29,7 @@ def main() -> None:
     optimizer = th.optim.Adam(model.policy.qf.parameters(), lr=model.qf_learning_rate)
     for _ in range(50):  # warm up
         sb3_style_critic_update(model, optimizer)
-    model._train_critic(100)
+    model.train_critic(100)
 
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(args.updates):
@@ -37,7 +37,7 @@ def main() -> None:
     print(f"SB3-STYLE, {args.updates} updates")
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.rows))
     with profile(activities=[ProfilerActivity.CPU]) as prof:
-        model._train_critic(args.updates)
+        model.train_critic(args.updates)
     print(f"QPROP FUSED, {args.updates} updates")
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.rows))
 

@@ -1,7 +1,7 @@
 """
 Speed benchmark, all measured in one run on one machine, reported as ratios (timings on shared machines are noisy).
 
-1. Critic gradient updates per second: QProp's critic training (``QProp._train_critic``) next to a straightforward
+1. Critic gradient updates per second: QProp's critic training (``QProp.train_critic``) next to a straightforward
    SB3-style critic update, as SB3's ``TD3.train`` does with one critic: ``ReplayBuffer.sample``, target from the target
    critic at the policy mean, MSE, ``torch.optim.Adam`` step, ``polyak_update``, one update per call. Same network
    (QProp's default [100, 100] ReLU critic), same minibatch size, same replay buffer.
@@ -9,8 +9,9 @@ Speed benchmark, all measured in one run on one machine, reported as ratios (tim
 3. With ``--async-critic``: ``QProp(async_critic=True)`` next to QProp and TRPO (the rows of ``--async-rows``; also
    with TRPO's network sizes, or with SB3's rollout forward instead of QPropPolicy's), for each vec-env configuration of
    ``--async-configs`` (DummyVecEnv or SubprocVecEnv, and the number of envs; every algorithm of a configuration gets
-   the same), with the critic's share of QProp's wall-clock (synchronous: time in ``_train_critic``; asynchronous: time
-   the policy step waited for the critic process, and the critic process's own time), the critic process's start-up
+   the same), with the critic's share of QProp's wall-clock (synchronous: the seconds of its critic rounds,
+   ``QProp.critic_round_stats``; asynchronous: time the policy step waited for the critic process, and the critic
+   process's own time), the critic process's start-up
    per start method, and the per-round spread. Each round is one ``learn()`` call of ``--env-steps`` steps, so the
    asynchronous side pays its per-call costs in every round: the start of the critic process (overlapped with the
    first batch) and the last round of the call (which ends before ``learn()`` returns); both are reported.
@@ -60,7 +61,7 @@ from sb3_qprop.common.async_critic import START_METHODS, CriticProcess
 
 def sb3_style_critic_update(model: QProp, qf_optimizer: th.optim.Optimizer) -> None:
     """One critic update the way SB3's TD3.train does it (one critic, policy mean as target action)."""
-    replay_data = model.replay_buffer.sample(model.qf_batch_size, env=model._vec_normalize_env)
+    replay_data = model.replay_buffer.sample(model.qf_batch_size, env=model.get_vec_normalize_env())
     with th.no_grad():
         next_actions = model.policy.mean_actions(replay_data.next_observations.float())
         next_q = model.policy.qf_target(replay_data.next_observations, next_actions)
@@ -88,7 +89,7 @@ def bench_critic(env_id: str, updates: int, rounds: int, batch_size: int) -> dic
 
     def qprop_critic(fused: bool) -> None:
         model.fused_critic = fused
-        model._train_critic(updates)
+        model.train_critic(updates)
 
     paths = {
         "sb3_style": lambda: [sb3_style_critic_update(model, baseline_optimizer) for _ in range(updates)],
@@ -130,17 +131,9 @@ def make_algo(name: str, env_id: str, n_steps: int, qf_updates_ratio: float):
     return PPO("MlpPolicy", env_id, n_steps=n_steps, batch_size=64, seed=0)
 
 
-def time_critic_training(model: QProp, totals: list[float]) -> None:
-    """Make ``model._train_critic`` add its wall-clock time to ``totals[0]``."""
-    train_critic = model._train_critic
-
-    def timed(gradient_steps: int) -> tuple[float, float]:
-        start = time.perf_counter()
-        result = train_critic(gradient_steps)
-        totals[0] += time.perf_counter() - start
-        return result
-
-    model._train_critic = timed  # type: ignore[method-assign]
+def reset_round_stats(model: QProp) -> None:
+    """Zero ``model.critic_round_stats`` (the critic rounds and their seconds, where they ran)."""
+    model.critic_round_stats.update(rounds=0, wait_seconds=0.0, round_seconds=0.0, startup_seconds=None)
 
 
 def bench_env_steps(env_id: str, steps: int, rounds: int, n_steps: int, qf_updates_ratio: float) -> dict:
@@ -148,19 +141,18 @@ def bench_env_steps(env_id: str, steps: int, rounds: int, n_steps: int, qf_updat
     models = {name: make_algo(name, env_id, n_steps, qf_updates_ratio) for name in algos}
     for model in models.values():  # warm up (and fill QProp's replay buffer past learning_starts)
         model.learn(n_steps, reset_num_timesteps=False)
-    critic_seconds = [0.0]
-    time_critic_training(models["qprop"], critic_seconds)
     rates: dict[str, list[float]] = {name: [] for name in algos}
     critic_shares = []
     for _ in range(rounds):
         for name, model in models.items():
-            critic_seconds[0] = 0.0
+            if name == "qprop":
+                reset_round_stats(model)
             start = time.perf_counter()
             model.learn(steps, reset_num_timesteps=False)
             elapsed = time.perf_counter() - start
             rates[name].append(steps / elapsed)
             if name == "qprop":
-                critic_shares.append(critic_seconds[0] / elapsed)
+                critic_shares.append(model.critic_round_stats["round_seconds"] / elapsed)
     ratios = {
         name: statistics.median([r / t for r, t in zip(rates[name], rates["trpo"], strict=True)])
         for name in ("qprop", "qprop_autograd", "ppo")
@@ -237,7 +229,7 @@ def bench_startup(env_id: str, methods: list[str]) -> dict[str, float]:
     seconds = {}
     for method in methods:
         process = CriticProcess(
-            model.policy, model.qf_optimizer, model.replay_buffer, model._critic_settings(), model._use_fused_critic(), method
+            model.policy, model.qf_optimizer, model.replay_buffer, model.critic_settings(), model.fused_critic, method
         )
         try:
             process.start_round(model.policy, model.qf_optimizer, 0, 1, model.replay_buffer, None, model.num_timesteps)
@@ -277,9 +269,6 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
         models = {name: make_async_algo(name, env_id, vec_env, n_envs, args.n_steps, args) for name in names}
         for model in models.values():  # warm up (and fill QProp's replay buffer past learning_starts)
             model.learn(args.n_steps * n_envs, reset_num_timesteps=False)
-        critic_seconds = [0.0]
-        if "qprop" in models:
-            time_critic_training(models["qprop"], critic_seconds)
         rates: dict[str, list[float]] = {name: [] for name in names}
         shares: dict[str, list[float]] = {"qprop_critic": []} if "qprop" in models else {}
         asynchronous = [name for name in names if name.startswith("qprop_async")]
@@ -287,17 +276,16 @@ def bench_async(env_id: str, args: argparse.Namespace) -> dict:
         async_stats = []
         for _ in range(args.rounds):
             for name, model in models.items():
-                critic_seconds[0] = 0.0
-                if name.startswith("qprop_async"):
-                    model._async_critic_stats.update(rounds=0, wait_seconds=0.0, round_seconds=0.0, startup_seconds=None)
+                if name.startswith("qprop"):
+                    reset_round_stats(model)
                 start = time.perf_counter()
                 model.learn(args.env_steps, reset_num_timesteps=False)
                 elapsed = time.perf_counter() - start
                 rates[name].append(args.env_steps / elapsed)
                 if name == "qprop":
-                    shares["qprop_critic"].append(critic_seconds[0] / elapsed)
+                    shares["qprop_critic"].append(model.critic_round_stats["round_seconds"] / elapsed)
                 elif name.startswith("qprop_async"):
-                    stats = dict(model._async_critic_stats)
+                    stats = dict(model.critic_round_stats)
                     if name == asynchronous[0]:
                         async_stats.append(stats)
                     shares[f"{name}_wait"].append(stats["wait_seconds"] / elapsed)
@@ -342,7 +330,7 @@ def _busy_critic(model: QProp, duty: float, stop: Event, ready: Event) -> None:
     ready.set()
     while not stop.is_set() and (parent is None or parent.is_alive()):
         start = time.perf_counter()
-        model._train_critic(CONTENTION_CHUNK)
+        model.train_critic(CONTENTION_CHUNK)
         if duty < 1.0:
             stop.wait((time.perf_counter() - start) * (1.0 - duty) / duty)
 
@@ -460,7 +448,7 @@ def async_markdown(section: dict) -> list[str]:
             if name not in rates:
                 continue
             if name == "qprop":
-                critic = f"{100 * share['qprop_critic']:.0f}% (`_train_critic`)"
+                critic = f"{100 * share['qprop_critic']:.0f}% (`train_critic`)"
             else:
                 wait, background = 100 * share[name + "_wait"], 100 * share[name + "_background"]
                 critic = f"{wait:.0f}% waiting ({background:.0f}% in the critic process)"
@@ -523,7 +511,7 @@ def sync_markdown(result: dict) -> list[str]:
         f"| {env['ratio_over_trpo']['qprop_autograd']:.2f} |",
         f"| SB3 PPO | {env['steps_per_s']['ppo']:.0f} | {env['ratio_over_trpo']['ppo']:.2f} |",
         "",
-        f"Critic training (`_train_critic`) took {100 * env['qprop_critic_share']:.0f}% of QProp's wall-clock time.",
+        f"Critic training (`train_critic`) took {100 * env['qprop_critic_share']:.0f}% of QProp's wall-clock time.",
         "",
     ]
     return lines

@@ -37,7 +37,7 @@ eta* (per fold, and the folds' mean as one batch-wide eta), the seconds of |s|^2
 training iteration (``learn``, after the measurement); the same on tests/envs.py's QuadraticBandit with the fitted
 critic of tests/test_estimator.py (``--bandit-batch-sizes``, ``--bandit-batches``). The batch is read in time order
 from the rollout buffer's arrays; this section uses public methods of QProp and its policy only (private: ``freeze``
-sets ``model._last_obs``, the setup reads ``model._n_qf_updates``).
+sets ``model._last_obs``, the setup reads ``model.n_qf_updates``).
 
 Advantage normalisation is switched off on the frozen model (``normalize_advantage=False``, unless
 ``--normalize-advantage``): with it each estimate is divided by a batch-dependent std whose size differs between the
@@ -75,8 +75,13 @@ from torch.func import functional_call, grad, vmap
 from benchmarks.common import make_env, module_command, rewrite_report
 from benchmarks.machine import machine_info, machine_text
 from sb3_qprop import QProp
-from sb3_qprop.common.control_variate import control_variate_weights, cross_fitted_eta, fold_index, taylor_advantage
-from sb3_qprop.qprop.qprop import OPTIMAL_ETA_FOLDS
+from sb3_qprop.common.control_variate import (
+    OPTIMAL_ETA_FOLDS,
+    control_variate_weights,
+    cross_fitted_eta,
+    fold_index,
+    taylor_advantage,
+)
 
 ESTIMATORS = ("none", "standard", "conservative", "aggressive", "optimal")
 #: the batch-wide or per-fold eta of the level section: fixed (0, 1, eta_emp) or each level's cross-fitted eta*
@@ -1039,7 +1044,7 @@ def main(argv: list[str] | None = None) -> None:
             "vecnormalize": vec_normalize is not None,
             "normalize_advantage": model.normalize_advantage,
             "analytic_scaling": model.analytic_scaling,
-            "n_qf_updates": model._n_qf_updates,
+            "n_qf_updates": model.n_qf_updates,
             "n_params": int(reference["gradient"].size),
             "frozen_check": frozen_check,
         },

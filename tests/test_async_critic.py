@@ -135,7 +135,7 @@ def test_round_in_critic_process_equals_train_critic(kwargs):
     model.learn(640)  # a trained critic with Adam state, a replay buffer, running VecNormalize statistics
     before = _critic_state(model)
     process = CriticProcess(
-        model.policy, model.qf_optimizer, model.replay_buffer, model._critic_settings(), model._use_fused_critic(), "fork"
+        model.policy, model.qf_optimizer, model.replay_buffer, model.critic_settings(), model._use_fused_critic(), "fork"
     )
     try:
         process.start_round(model.policy, model.qf_optimizer, 123, 300, model.replay_buffer, model._vec_normalize_env, 640)
@@ -172,7 +172,7 @@ def test_one_iteration_of_lag(monkeypatch):
     policy_batch, start_round = model._policy_batch, CriticProcess.start_round
 
     def spy_policy_batch(*args, **kwargs):
-        seen.append((model._n_qf_updates, model.replay_buffer.size()))
+        seen.append((model.n_qf_updates, model.replay_buffer.size()))
         return policy_batch(*args, **kwargs)
 
     def actor() -> dict[str, th.Tensor]:
@@ -187,7 +187,7 @@ def test_one_iteration_of_lag(monkeypatch):
     model.learn(4 * 64)
     assert seen == [(0, 64), (32, 128), (64, 192), (96, 256)]  # synchronous: (32, 64), (64, 128), ...
     assert [size for size, _ in rounds] == [64, 128, 192, 256]
-    assert model._n_qf_updates == 4 * 32  # the last round ended before learn() returned
+    assert model.n_qf_updates == 4 * 32  # the last round ended before learn() returned
     assert _no_critic_process(model)
     _assert_equal_params(rounds[-1][1], actor())  # the last round used the actor after the last policy step
     assert not _params_equal(rounds[-2][1], actor())
@@ -214,7 +214,7 @@ def test_learn_in_two_calls_same_as_one():
     twice.learn(2 * 64)
     twice.learn(2 * 64, reset_num_timesteps=False)
     _assert_equal_params(_params(once), _params(twice))
-    assert once._n_qf_updates == twice._n_qf_updates == 4 * 32
+    assert once.n_qf_updates == twice.n_qf_updates == 4 * 32
 
 
 def test_spawn_gives_the_fork_result():
@@ -226,7 +226,7 @@ def test_spawn_gives_the_fork_result():
     forked = QProp("MlpPolicy", "Pendulum-v1", seed=1, **SMALL).learn(3 * 64)
     _assert_equal_params(_params(spawned), _params(forked))
     _assert_gone(spy.processes)
-    assert spawned._async_critic_stats["rounds"] == 3 and spawned._async_critic_stats["startup_seconds"] > 0
+    assert spawned.critic_round_stats["rounds"] == 3 and spawned.critic_round_stats["startup_seconds"] > 0
 
 
 # ------------------------------------------------------------------ errors and the process's lifetime
@@ -263,7 +263,7 @@ def test_exception_in_critic_process_surfaces(monkeypatch):
     assert model.num_timesteps == 2 * 64  # raised at the synchronisation after the first round
     _assert_gone(spy.processes)
     _assert_same_critic_state(_critic_state(model), before)  # the failed round changed nothing
-    assert model._n_qf_updates == 0
+    assert model.n_qf_updates == 0
     assert model.replay_buffer.size() == 2 * 64  # the batch held back during the round is in the buffer
 
 
@@ -309,7 +309,7 @@ def test_killed_critic_process_surfaces(monkeypatch, after_round):
         model.learn(4 * 64, callback=killer)
     assert model.num_timesteps == (3 if after_round else 2) * 64  # at the synchronisation after the kill
     _assert_gone([killer.process])
-    assert model._n_qf_updates == (2 * 32 if after_round else 0)
+    assert model.n_qf_updates == (2 * 32 if after_round else 0)
     assert _no_critic_process(model)
 
 
@@ -318,12 +318,12 @@ def test_diverging_critic_surfaces():
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
     model.learn(2 * 64)
     model.replay_buffer.rewards[10] = np.inf  # the buffer is in shared memory; sampled by the next round
-    before, n_qf_updates, spy = _critic_state(model), model._n_qf_updates, ProcessSpy()
+    before, n_qf_updates, spy = _critic_state(model), model.n_qf_updates, ProcessSpy()
     with pytest.raises(ValueError, match=r"critic loss is not finite .* left as they were before this round"):
         model.learn(2 * 64, callback=spy, reset_num_timesteps=False)
     assert model.num_timesteps == 4 * 64  # raised at the synchronisation after the round
     _assert_same_critic_state(_critic_state(model), before)
-    assert model._n_qf_updates == n_qf_updates
+    assert model.n_qf_updates == n_qf_updates
     _assert_gone(spy.processes)
 
 
@@ -338,7 +338,7 @@ def test_no_process_after_interrupt(error):
     assert _no_critic_process(model)
     assert model.num_timesteps == 2 * 64 + 10
     assert model.replay_buffer.size() == 2 * 64 + 9  # the step the callback interrupted is not stored, as without async
-    assert model._n_qf_updates == 32  # the round in flight was dropped
+    assert model.n_qf_updates == 32  # the round in flight was dropped
     model.learn(64, reset_num_timesteps=False)  # and training goes on
 
 
@@ -375,7 +375,7 @@ def test_interrupt_while_waiting_for_a_round(monkeypatch, twice):
     with pytest.raises(KeyboardInterrupt):
         model.learn(4 * 64, callback=spy)
     stopped_after = time.monotonic() - interrupted_at[0]
-    assert model.num_timesteps == 2 * 64 and model._n_qf_updates == 0  # interrupted at the wait for the first round
+    assert model.num_timesteps == 2 * 64 and model.n_qf_updates == 0  # interrupted at the wait for the first round
     assert model.replay_buffer.size() == 2 * 64  # batch 2, held back during that round, is in the buffer
     assert stopped_after < async_critic.STOP_TIMEOUT / 2  # terminated, not given STOP_TIMEOUT to end the round
     _assert_gone(spy.processes)
@@ -386,7 +386,7 @@ def test_callback_stop_ends_the_round():
     spy = ProcessSpy(stop_at=2 * 64 + 10)
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL).learn(4 * 64, callback=spy)
     _assert_gone(spy.processes)
-    assert model._n_qf_updates == 2 * 32  # the round of the last batch ended before learn() returned
+    assert model.n_qf_updates == 2 * 32  # the round of the last batch ended before learn() returned
     assert model.replay_buffer.size() == 2 * 64 + 9  # as without async_critic: the stopped step is not stored
 
 
@@ -394,7 +394,7 @@ def test_process_stopped_on_garbage_collection():
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **{**SMALL, "async_critic": False}).learn(64)
     model._critic_runner = AsynchronousCritic("fork")
     model._critic_runner.process = CriticProcess(
-        model.policy, model.qf_optimizer, model.replay_buffer, model._critic_settings(), True, "fork"
+        model.policy, model.qf_optimizer, model.replay_buffer, model.critic_settings(), True, "fork"
     )
     process = model._critic_runner.process.process
     assert process.is_alive()
@@ -408,7 +408,7 @@ def test_state_that_does_not_pickle_raises_as_it_is():
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **SMALL)
     model._make_replay_buffer()
     model.replay_buffer.lock = threading.Lock()  # an attribute of the replay buffer that pickle refuses
-    settings = model._critic_settings()
+    settings = model.critic_settings()
     with pytest.raises(TypeError, match=r"cannot pickle '_thread\.lock' object"):
         CriticProcess(model.policy, model.qf_optimizer, model.replay_buffer, settings, True, "spawn")
     assert not [child for child in multiprocessing.active_children() if child.name == "QProp critic"]
@@ -418,7 +418,7 @@ def test_state_that_does_not_pickle_raises_as_it_is():
 def test_process_waits_between_rounds(start_method):
     """The critic process outlives a pause between rounds longer than its check for a vanished main process."""
     model = QProp("MlpPolicy", "Pendulum-v1", seed=0, **{**SMALL, "async_critic": False}).learn(64)
-    settings = model._critic_settings()
+    settings = model.critic_settings()
     process = CriticProcess(model.policy, model.qf_optimizer, model.replay_buffer, settings, True, start_method)
     try:
         for _ in range(2):
@@ -440,7 +440,7 @@ from tests.test_async_critic import SlowInCriticProcess
 SlowInCriticProcess.main_pid = os.getpid()
 policy = SlowInCriticProcess if sys.argv[1] == "during_round" else "MlpPolicy"
 model = QProp(policy, "Pendulum-v1", n_steps=64, learning_starts=64, buffer_size=1000, seed=0).learn(64)
-process = CriticProcess(model.policy, model.qf_optimizer, model.replay_buffer, model._critic_settings(), True, "fork")
+process = CriticProcess(model.policy, model.qf_optimizer, model.replay_buffer, model.critic_settings(), True, "fork")
 process.start_round(model.policy, model.qf_optimizer, 0, 8, model.replay_buffer, None, 64)
 if sys.argv[1] == "between_rounds":
     process.wait()
@@ -631,7 +631,7 @@ def test_loaded_replay_buffer_moves_to_shared_memory(tmp_path, buffer_size):
     assert model.replay_buffer.observations[:rows].any()
     if buffer_size > 4 * 64:  # the loaded rows came along into shared memory, and the new batch after them
         assert np.array_equal(model.replay_buffer.observations[:rows], source.replay_buffer.observations[:rows])
-    assert model._n_qf_updates == 32
+    assert model.n_qf_updates == 32
 
 
 def test_replay_buffer_larger_than_the_memory_refused(monkeypatch):
@@ -665,7 +665,7 @@ def test_critic_process_does_not_write_the_replay_buffer(monkeypatch):
     model.learn(3 * 64)
     replay_buffer = model.replay_buffer
     assert not replay_buffer.dones[replay_buffer.pos - 1].any()  # sampling sets timeouts[pos - 1] there
-    process = CriticProcess(model.policy, model.qf_optimizer, replay_buffer, model._critic_settings(), True, "fork")
+    process = CriticProcess(model.policy, model.qf_optimizer, replay_buffer, model.critic_settings(), True, "fork")
     try:
         timeouts = replay_buffer.timeouts.tobytes()  # now a view of the shared array
         process.start_round(model.policy, model.qf_optimizer, 0, 8, replay_buffer, None, 3 * 64)  # one sampling call

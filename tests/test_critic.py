@@ -82,14 +82,14 @@ def test_diverged_critic_round_changes_nothing(fused):
     """A critic round whose loss is not finite raises, and leaves the critic, its target and optimizer as before."""
     model = QProp("MlpPolicy", "Pendulum-v1", fused_critic=fused, seed=0, **SMALL)
     model.learn(128)
-    assert model._n_qf_updates > 0
+    assert model.n_qf_updates > 0
     model.replay_buffer.rewards[10] = np.inf  # sampled by the next round with near certainty (2048 of 192)
-    before, policy_before, n_qf_updates = _critic_state(model), copy.deepcopy(model.policy.state_dict()), model._n_qf_updates
+    before, policy_before, n_qf_updates = _critic_state(model), copy.deepcopy(model.policy.state_dict()), model.n_qf_updates
     with pytest.raises(ValueError, match=r"critic loss is not finite .* left as they were before this round"):
         model.learn(64, reset_num_timesteps=False)
     _assert_same(_critic_state(model), before)
     _assert_same(model.policy.state_dict(), policy_before)
-    assert model._n_qf_updates == n_qf_updates
+    assert model.n_qf_updates == n_qf_updates
 
 
 def _missing(monkeypatch):
@@ -122,7 +122,7 @@ def test_fused_critic_falls_back_to_autograd(monkeypatch, break_op):
     messages = [str(warning.message) for warning in caught if "fused critic" in str(warning.message)]
     assert len(messages) == 1, messages
     assert "trained with autograd instead" in messages[0]
-    assert model._n_qf_updates == reference._n_qf_updates == 4 * 32
+    assert model.n_qf_updates == reference.n_qf_updates == 4 * 32
     _assert_same(model.policy.state_dict(), reference.policy.state_dict())
 
 

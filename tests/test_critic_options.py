@@ -54,7 +54,7 @@ def test_target_policy_noise_is_clipped_and_scaled():
     env = gym.make("Pendulum-v1")  # actions in [-2, 2]: half-range 2
     model = QProp("MlpPolicy", env, n_steps=64, target_policy_noise=0.2, target_noise_clip=0.3, seed=0)
     th.manual_seed(0)
-    noise = target_policy_noise(th.zeros(100_000, 1), model._critic_settings())
+    noise = target_policy_noise(th.zeros(100_000, 1), model.critic_settings())
     assert noise.abs().max().item() == pytest.approx(0.3 * 2)
     assert abs(noise.mean().item()) < 0.01
     # away from the clip, a Gaussian of std 0.2 * 2: compare the fraction within one std
@@ -74,7 +74,7 @@ def test_critic_round_with_smoothing_makes_its_tensors_on_the_critics_device():
     for _ in range(50):
         replay_buffer.add(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 1)), np.zeros(1), np.zeros(1), [{}])
     with pytest.raises(RuntimeError, match="item\\(\\) cannot be called on meta tensors"):
-        train_critic(policy, optimizer, replay_buffer, None, model._critic_settings(), 4, False, 0)
+        train_critic(policy, optimizer, replay_buffer, None, model.critic_settings(), 4, False, 0)
 
 
 @pytest.mark.parametrize(

@@ -33,7 +33,7 @@ def test_example_reproduces_its_first_iterations(tmp_path):
     model.learn(3 * 2048)
     model.get_env().close()
     eval_env.close()
-    assert model._n_qf_updates > 0  # the third iteration trained the critic (learning_starts 5000)
+    assert model.n_qf_updates > 0  # the third iteration trained the critic (learning_starts 5000)
     assert state_sha256(model.policy) == EXPECTED_STATE_SHA256, (
         "examples/train_hopper.py no longer reproduces the run whose results the README states: measure it again "
         f"(python examples/train_hopper.py), update the README and record {state_sha256(model.policy)} here"

@@ -110,7 +110,7 @@ def test_unsupported_critics_use_autograd():
     )
     assert not supports_fused_update(model.policy.qf, model.qf_optimizer)
     model.learn(128)  # trains through critic_update
-    assert model._n_qf_updates == 128
+    assert model.n_qf_updates == 128
     relu_critic = QProp("MlpPolicy", "Pendulum-v1", seed=0).policy.qf
     assert not supports_fused_update(relu_critic, th.optim.SGD(relu_critic.parameters(), lr=0.1))
     assert not supports_fused_update(relu_critic, th.optim.Adam(relu_critic.parameters(), weight_decay=1e-4))

@@ -134,7 +134,7 @@ def test_nu_zero_is_qprop(monkeypatch):
     def fail():
         raise AssertionError("nu = 0 drew replay states")
 
-    monkeypatch.setattr(model, "_replay_observations", fail)
+    monkeypatch.setattr(model, "sample_replay_observations", fail)
     model.learn(4 * BATCH)
     for (name, expected), (_, actual) in zip(
         reference.policy.state_dict().items(), model.policy.state_dict().items(), strict=True
@@ -156,7 +156,7 @@ def test_nu_one_is_the_deterministic_policy_gradient(monkeypatch):
     )
     model.learn(2 * BATCH)
     replay_states = th.randn(50, 3, generator=th.Generator().manual_seed(0))
-    monkeypatch.setattr(model, "_replay_observations", lambda: replay_states)
+    monkeypatch.setattr(model, "sample_replay_observations", lambda: replay_states)
     gradient = model.estimate_policy_gradient()
     assert th.count_nonzero(gradient["log_std"]) == 0
     # by hand: mu(s) = W s + b, so d/dW mean_s Q(s, mu(s)) = mean_s grad_a Q(s, mu(s)) s^T
@@ -263,7 +263,7 @@ def test_replay_states_leave_out_the_current_batch(monkeypatch, off_policy_windo
     current batch only, no state is drawn and nu is 0.
     """
     drawn = []
-    replay_observations = QProp._replay_observations
+    replay_observations = QProp.sample_replay_observations
 
     def spy(model: QProp, exclude_rows: int = 0) -> th.Tensor | None:
         states = replay_observations(model, exclude_rows)
@@ -271,7 +271,7 @@ def test_replay_states_leave_out_the_current_batch(monkeypatch, off_policy_windo
         drawn.append((states, th.as_tensor(batch), model.replay_buffer.observations[: model.replay_buffer.size()]))
         return states
 
-    monkeypatch.setattr(QProp, "_replay_observations", spy)
+    monkeypatch.setattr(QProp, "sample_replay_observations", spy)
     model = QProp(
         "MlpPolicy",
         "Pendulum-v1",

@@ -34,7 +34,7 @@ def test_variants_run_and_log(tmp_path, eta_mode, policy_update):
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
     for key in LOGGED + (["train/is_line_search_success"] if policy_update == "trpo" else []):
         assert key in header, key
-    assert model._n_qf_updates == 4 * 32  # every iteration trains the critic: round(0.5 * 64) steps
+    assert model.n_qf_updates == 4 * 32  # every iteration trains the critic: round(0.5 * 64) steps
     rows = [line.split(",") for line in (tmp_path / "progress.csv").read_text().splitlines()[1:]]
     fraction = float(rows[-1][header.index("train/eta_active_fraction")])
     expected = {"standard": (1.0, 1.0), "aggressive": (1.0, 1.0), "none": (0.0, 0.0), "conservative": (0.05, 0.95)}
@@ -47,7 +47,7 @@ def test_no_control_variate_before_learning_starts(tmp_path):
     model = QProp("MlpPolicy", "Pendulum-v1", eta_mode="standard", seed=0, **{**SMALL, "learning_starts": 10_000})
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(128)
-    assert model._n_qf_updates == 0
+    assert model.n_qf_updates == 0
     fractions = [line.split(",") for line in (tmp_path / "progress.csv").read_text().splitlines()]
     column = fractions[0].index("train/eta_active_fraction")
     assert all(float(row[column]) == 0.0 for row in fractions[1:] if row[column])
@@ -61,7 +61,7 @@ def test_multi_env_and_vecnormalize():
     assert model.replay_buffer.size() == 3 * 64 and model.replay_buffer.n_envs == 3
     # the replay buffer keeps original observations: Pendulum's cos/sin lie in [-1, 1], normalised ones do not
     assert np.abs(model.replay_buffer.observations[: 3 * 64, :, :2]).max() <= 1.0 + 1e-6
-    assert model._n_qf_updates == 3 * round(0.5 * 64 * 3)
+    assert model.n_qf_updates == 3 * round(0.5 * 64 * 3)
 
 
 def test_subproc_vec_env():

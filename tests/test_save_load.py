@@ -30,7 +30,7 @@ def test_save_load_roundtrip(tmp_path):
     # and so does the critic's optimizer state
     state = loaded.qf_optimizer.state_dict()["state"]
     assert state and all(th.equal(state[k]["exp_avg"], model.qf_optimizer.state_dict()["state"][k]["exp_avg"]) for k in state)
-    assert loaded._n_qf_updates == model._n_qf_updates > 0
+    assert loaded.n_qf_updates == model.n_qf_updates > 0
     # hyperparameters survive
     assert loaded.eta_mode == model.eta_mode and loaded.qf_updates_ratio == 0.5
     # loading to evaluate allocates no replay buffer

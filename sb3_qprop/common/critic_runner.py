@@ -45,10 +45,10 @@ class CriticRound(NamedTuple):
 
 class RoundReport(NamedTuple):
     """
-    A round that ended: its gradient steps, and the values to log (``train/qf_loss``, the mean critic loss over the
-    steps, and ``train/q_mean``, the mean Q_w(s, a) after it; for a round in the critic process also
-    ``train/critic_wait_time``, the seconds the main process waited for it, and ``train/critic_round_time``, its seconds
-    in the critic process).
+    A round that ended: its gradient steps, and the values to log: ``train/qf_loss``, the mean critic loss over the
+    steps, ``train/q_mean``, the mean Q_w(s, a) after it, ``train/critic_round_time``, its seconds (in the critic
+    process, where it ran there), and for a round in the critic process ``train/critic_wait_time``, the seconds the
+    main process waited for it.
     """
 
     steps: int
@@ -60,7 +60,11 @@ RoundPlan = Callable[[], CriticRound | None]
 
 
 def new_round_stats() -> dict[str, Any]:
-    """:return: zero timings of the critic process's rounds: rounds, seconds waited for them, their seconds, start-up"""
+    """
+    :return: zero statistics of critic rounds: ``rounds``, ``round_seconds`` (their seconds, where they ran),
+        ``wait_seconds`` (the seconds the main process waited for rounds in the critic process) and
+        ``startup_seconds`` (the critic process's, None until known)
+    """
     return {"rounds": 0, "wait_seconds": 0.0, "round_seconds": 0.0, "startup_seconds": None}
 
 
@@ -107,7 +111,15 @@ class CriticRunner(ABC):
 
 
 class SynchronousCritic(CriticRunner):
-    """The critic trains in this process, right before the policy step, on the buffer with this batch (Algorithm 1)."""
+    """
+    The critic trains in this process, right before the policy step, on the buffer with this batch (Algorithm 1).
+
+    :param stats: where the rounds and their seconds add up (``new_round_stats()``; kept by the caller across runners)
+    """
+
+    def __init__(self, stats: dict[str, Any] | None = None):
+        #: the rounds, and their seconds
+        self.stats = new_round_stats() if stats is None else stats
 
     def transitions_buffer(self, replay_buffer: ReplayBuffer) -> ReplayBuffer:
         return replay_buffer
@@ -116,8 +128,13 @@ class SynchronousCritic(CriticRunner):
         critic_round = plan()
         if critic_round is None:
             return None
+        start = time.perf_counter()
         loss, q_mean = run_round(critic_round)
-        return RoundReport(critic_round.gradient_steps, {"train/qf_loss": loss, "train/q_mean": q_mean})
+        seconds = time.perf_counter() - start
+        self.stats["rounds"] += 1
+        self.stats["round_seconds"] += seconds
+        logs = {"train/qf_loss": loss, "train/q_mean": q_mean, "train/critic_round_time": seconds}
+        return RoundReport(critic_round.gradient_steps, logs)
 
     def after_policy_step(self, plan: RoundPlan) -> None:
         pass

@@ -11,6 +11,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 
+from sb3_qprop.common.control_variate import taylor_advantage
 from sb3_qprop.common.critic import QNetwork
 
 __all__ = ["MlpPolicy", "QPropPolicy"]
@@ -156,6 +157,19 @@ class QPropPolicy(ActorCriticPolicy):
         """:return: mu_theta(s), the mean of the Gaussian policy (before any clipping)"""
         features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
         return self.action_net(self.mlp_extractor.forward_actor(features))
+
+    def taylor_advantage(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        :param obs: states s
+        :param actions: actions a taken in them
+        :return: A_bar = grad_a Q_w(s, a)|_{a=mu(s)} . (a - mu(s)) (Eq. 8): the first-order Taylor expansion of the
+            critic ``qf`` around the policy's mean action, the control variate's term; no gradient flows to the actor
+        """
+        with th.no_grad():
+            mean_actions = self.mean_actions(obs)
+        mean_actions.requires_grad_(True)
+        action_gradient = th.autograd.grad(self.qf(obs, mean_actions).sum(), mean_actions)[0]
+        return taylor_advantage(action_gradient, actions, mean_actions.detach())
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

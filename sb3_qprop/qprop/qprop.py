@@ -31,7 +31,6 @@ from sb3_qprop.common.control_variate import (
     control_variate_weights,
     cross_fitted_eta,
     fold_index,
-    taylor_advantage,
 )
 from sb3_qprop.common.critic_runner import (
     AsynchronousCritic,
@@ -292,10 +291,10 @@ class QProp(OnPolicyAlgorithm):
         self.replay_buffer = None
         self._n_qf_updates = 0
         self._fused_critic_works: bool | None = None  # checked at the first critic round (see _use_fused_critic)
-        # where the critic trains: in this process, or (inside learn() with async_critic) in its own; the timings of
-        # the rounds in the critic process
-        self._critic_runner: CriticRunner = SynchronousCritic()
-        self._async_critic_stats = new_round_stats()
+        #: the critic rounds so far, and their seconds (``new_round_stats``): for timing a run; not saved
+        self.critic_round_stats = new_round_stats()
+        # where the critic trains: in this process, or (inside learn() with async_critic) in its own
+        self._critic_runner: CriticRunner = SynchronousCritic(self.critic_round_stats)
         if self.env is not None:
             check_batch_size(self, self.env.num_envs)
 
@@ -458,6 +457,11 @@ class QProp(OnPolicyAlgorithm):
 
     # ------------------------------------------------------------------ 1. the critic Q_w (Eq. 13)
 
+    @property
+    def n_qf_updates(self) -> int:
+        """The critic's gradient steps so far (until the first, the control variate is off)."""
+        return self._n_qf_updates
+
     def train_critic(self, gradient_steps: int) -> tuple[float, float]:
         """
         A round of critic training (Eq. 13) in this process: ``gradient_steps`` steps on minibatches of
@@ -498,14 +502,14 @@ class QProp(OnPolicyAlgorithm):
             self.qf_optimizer,
             self.replay_buffer,
             self._vec_normalize_env,
-            self._critic_settings(),
+            self.critic_settings(),
             self._use_fused_critic(),
             gradient_steps,
             self.num_timesteps,
         )
 
-    def _critic_settings(self) -> CriticSettings:
-        """:return: the critic's hyperparameters, as a critic round takes them"""
+    def critic_settings(self) -> CriticSettings:
+        """:return: the critic's hyperparameters, as a round of critic training takes them (e.g. in a ``CriticProcess``)"""
         return CriticSettings(
             batch_size=self.qf_batch_size,
             gamma=self.gamma,
@@ -560,14 +564,8 @@ class QProp(OnPolicyAlgorithm):
         :param eta_mode: the control variate (``"none"``: A_bar = 0 and eta = 0)
         """
         observations, actions, advantages = rollout_data.observations, rollout_data.actions, rollout_data.advantages
-        with th.no_grad():
-            mean_actions = self.policy.mean_actions(observations)
-        if eta_mode == "none":
-            taylor_adv = th.zeros_like(advantages)
-        else:
-            mean_actions.requires_grad_(True)
-            action_gradient = th.autograd.grad(self.policy.qf(observations, mean_actions).sum(), mean_actions)[0]
-            taylor_adv = taylor_advantage(action_gradient, actions, mean_actions.detach())
+        no_critic = eta_mode == "none"
+        taylor_adv = th.zeros_like(advantages) if no_critic else self.policy.taylor_advantage(observations, actions)
         if eta_mode == "optimal":
             eta = cross_fitted_eta(advantages, taylor_adv, OPTIMAL_ETA_FOLDS).per_sample
         else:
@@ -581,7 +579,7 @@ class QProp(OnPolicyAlgorithm):
         """
         return self.rollout_buffer._get_samples(np.arange(self.rollout_buffer.buffer_size * self.n_envs))
 
-    def _replay_observations(self, exclude_rows: int = 0) -> th.Tensor | None:
+    def sample_replay_observations(self, exclude_rows: int = 0) -> th.Tensor | None:
         """
         ``off_policy_batch_size`` states from the replay buffer, normalised with the current VecNormalize statistics:
         from the whole buffer, or from its ``off_policy_window`` most recent transitions, in either case before the
@@ -674,7 +672,7 @@ class QProp(OnPolicyAlgorithm):
         replay_observations = None
         if rule.draws_replay_states and critic_trained:
             # states of the batches before this one (None while the buffer holds this batch only)
-            replay_observations = self._replay_observations(exclude_rows=self.n_steps)
+            replay_observations = self.sample_replay_observations(exclude_rows=self.n_steps)
         nu = 0.0
         if replay_observations is not None:
             actor_params = [param for _, param in self.policy.actor_named_parameters()]
@@ -882,7 +880,7 @@ class QProp(OnPolicyAlgorithm):
             self.ep_info_buffer, self.ep_success_buffer = episode_buffers
             if self._vec_normalize_env is not None:
                 self._vec_normalize_env.training = normalize_training  # type: ignore[assignment]
-        self._estimate_replay_observations = self._replay_observations() if nu > 0 else None
+        self._estimate_replay_observations = self.sample_replay_observations() if nu > 0 else None
         return self._batch_policy_gradient(eta_mode, nu)
 
     def _batch_policy_gradient(self, eta_mode: str, nu: float = 0.0) -> dict[str, th.Tensor]:
@@ -892,7 +890,7 @@ class QProp(OnPolicyAlgorithm):
         if nu > 0:
             replay_observations = self._estimate_replay_observations
             if replay_observations is None:
-                replay_observations = self._estimate_replay_observations = self._replay_observations()
+                replay_observations = self._estimate_replay_observations = self.sample_replay_observations()
         rollout_data = next(self.rollout_buffer.get(batch_size=None))
         if eta_mode == "optimal":
             rollout_data = self._time_ordered()
@@ -913,8 +911,8 @@ class QProp(OnPolicyAlgorithm):
     def _excluded_save_params(self) -> list[str]:
         # whether the fused critic works is a property of the torch that runs the model, not of the model
         excluded = ["qf_optimizer", "actor_optimizer", "_fused_critic_works", "_estimate_replay_observations"]
-        # where the critic trains and the timings of its process belong to a learn() call, not to the model
-        excluded += ["_critic_runner", "_async_critic_stats"]
+        # where the critic trains and the timings of its rounds belong to a run, not to the model
+        excluded += ["_critic_runner", "critic_round_stats"]
         return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
@@ -963,11 +961,11 @@ class QProp(OnPolicyAlgorithm):
         except ValueError:
             self.replay_buffer = replay_buffer
             raise
-        self._critic_runner = AsynchronousCritic(self.async_critic_start_method, self._async_critic_stats)
+        self._critic_runner = AsynchronousCritic(self.async_critic_start_method, self.critic_round_stats)
         try:
             return learn()
         finally:
-            runner, self._critic_runner = self._critic_runner, SynchronousCritic()
+            runner, self._critic_runner = self._critic_runner, SynchronousCritic(self.critic_round_stats)
             runner.close(self.replay_buffer)  # a batch cut short (a callback stopped learn(), an error) joins the buffer
 
 
