@@ -10,8 +10,9 @@ from collections.abc import Callable
 from typing import Protocol
 
 import torch as th
-from sb3_contrib.common.utils import flat_grad
 from torch import nn
+
+from sb3_qprop.common.utils import flat_gradient
 
 
 class GaussianPolicy(Protocol):
@@ -39,7 +40,7 @@ def hessian_vector_product(
     :return: (F + damping I) vector, flat
     """
     jacobian_vector_product = (grad_kl * vector).sum()
-    return flat_grad(jacobian_vector_product, params, retain_graph=retain_graph) + damping * vector
+    return flat_gradient(jacobian_vector_product, params, retain_graph=retain_graph) + damping * vector
 
 
 class _MeanActions(nn.Module):

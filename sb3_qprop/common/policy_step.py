@@ -12,7 +12,7 @@ from typing import Protocol
 
 import numpy as np
 import torch as th
-from sb3_contrib.common.utils import conjugate_gradient_solver, flat_grad
+from sb3_contrib.common.utils import conjugate_gradient_solver
 from stable_baselines3.common.distributions import Distribution, kl_divergence
 from stable_baselines3.common.logger import Logger
 from torch import nn
@@ -20,7 +20,7 @@ from torch.nn import functional as F
 
 from sb3_qprop.common.fisher import hessian_vector_product
 from sb3_qprop.common.surrogate import PolicyBatch, Surrogate, SurrogatePolicy
-from sb3_qprop.common.utils import check_finite, copy_flat_into
+from sb3_qprop.common.utils import check_finite, copy_flat_into, flat, flat_gradient
 
 
 class StepPolicy(SurrogatePolicy, Protocol):
@@ -101,15 +101,15 @@ class TrustRegionStep(PolicyStep):
             replay = (surrogate.replay_observations, problem.old_replay_distribution)
         objective, distribution = surrogate()
         kl_div = kl_divergence(distribution, old_distribution).mean()
-        policy_gradient = flat_grad(objective, actor_params, retain_graph=True)
+        policy_gradient = flat_gradient(objective, actor_params, retain_graph=True)
         check_finite(policy_gradient.detach().cpu().numpy(), "policy gradient", problem.num_timesteps)
-        grad_kl = flat_grad(kl_div, actor_params, create_graph=True, retain_graph=True)
+        grad_kl = flat_gradient(kl_div, actor_params, create_graph=True, retain_graph=True)
 
         products = [partial(hessian_vector_product, actor_params, grad_kl, damping=self.cg_damping)]
         if replay is not None:
             replay_observations, old_replay_distribution = replay
             replay_kl = kl_divergence(problem.policy.get_distribution(replay_observations), old_replay_distribution).mean()
-            grad_replay_kl = flat_grad(replay_kl, actor_params, create_graph=True, retain_graph=True)
+            grad_replay_kl = flat_gradient(replay_kl, actor_params, create_graph=True, retain_graph=True)
             products.append(partial(hessian_vector_product, actor_params, grad_replay_kl, damping=self.cg_damping))
 
         def fisher_product(vector: th.Tensor) -> th.Tensor:
@@ -174,11 +174,11 @@ class AdamStep(PolicyStep):
         for _ in range(self.gradient_steps):
             objective, _ = problem.surrogate()
             gradients = th.autograd.grad(-objective, actor_params)
-            flat_gradient = th.cat([g.flatten() for g in gradients])
-            if not bool(th.isfinite(flat_gradient).all()):
+            flat_gradients = flat(list(gradients))
+            if not bool(th.isfinite(flat_gradients).all()):
                 copy_flat_into(actor_params, params_before)
                 self.optimizer.load_state_dict(optimizer_state_before)
-            check_finite(flat_gradient.cpu().numpy(), "policy gradient", problem.num_timesteps)
+            check_finite(flat_gradients.cpu().numpy(), "policy gradient", problem.num_timesteps)
             for param, gradient in zip(actor_params, gradients, strict=True):
                 param.grad = gradient
             self.optimizer.step()
@@ -284,7 +284,7 @@ class PPOStep(PolicyStep):
                         print(f"Early stopping at step {epoch} due to reaching max kl: {approx_kl:.2f}")
                     break
                 gradients = th.autograd.grad(loss, params)
-                check_finite(th.cat([g.flatten() for g in gradients]).cpu().numpy(), "PPO gradient", problem.num_timesteps)
+                check_finite(flat(list(gradients)).cpu().numpy(), "PPO gradient", problem.num_timesteps)
                 for param, gradient in zip(params, gradients, strict=True):
                     param.grad = gradient
                 th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)

@@ -7,15 +7,30 @@ import torch as th
 from torch import nn
 
 
-def gradients(output: th.Tensor, params: list[nn.Parameter]) -> list[th.Tensor]:
-    """:return: d output / d param for each of ``params``, zeros for the parameters ``output`` does not use"""
-    grads = th.autograd.grad(output, params, allow_unused=True)
+def flat(tensors: list[th.Tensor]) -> th.Tensor:
+    """:return: the tensors flattened and concatenated, in order: the flat-vector convention of the package"""
+    return th.cat([tensor.flatten() for tensor in tensors])
+
+
+def gradients(
+    output: th.Tensor, params: list[nn.Parameter], create_graph: bool = False, retain_graph: bool | None = None
+) -> list[th.Tensor]:
+    """
+    :param output: a scalar
+    :param params: the parameters to differentiate by
+    :param create_graph: build the graph of the gradients (for a second derivative)
+    :param retain_graph: keep the graph of ``output`` (default: ``create_graph``)
+    :return: d output / d param for each of ``params``, zeros for the parameters ``output`` does not use
+    """
+    grads = th.autograd.grad(output, params, create_graph=create_graph, retain_graph=retain_graph, allow_unused=True)
     return [th.zeros_like(param) if grad is None else grad for param, grad in zip(params, grads, strict=True)]
 
 
-def flat_gradient(output: th.Tensor, params: list[nn.Parameter]) -> th.Tensor:
-    """:return: :func:`gradients` as one flat vector, in the order of ``params``"""
-    return th.cat([grad.flatten() for grad in gradients(output, params)])
+def flat_gradient(
+    output: th.Tensor, params: list[nn.Parameter], create_graph: bool = False, retain_graph: bool | None = None
+) -> th.Tensor:
+    """:return: :func:`gradients` as one flat vector (:func:`flat`), in the order of ``params``"""
+    return flat(gradients(output, params, create_graph, retain_graph))
 
 
 def unflatten_like(flat: th.Tensor, like: list[th.Tensor]) -> list[th.Tensor]:
