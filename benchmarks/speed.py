@@ -29,7 +29,7 @@ From the repository root::
 
     python -m benchmarks.speed                       # Hopper-v5, writes docs/benchmarks/speed.md and speed.json
     python -m benchmarks.speed --rounds 1 --critic-updates 200 --env-steps 2000 --output /tmp/speed   # smoke run
-    python -m benchmarks.speed --async-critic --only-async --env-steps 20000 --rounds 5   # issue 9, idle machine
+    python -m benchmarks.speed --async-critic --only-async --env-steps 20000 --rounds 5   # async_critic, idle machine
     python -m benchmarks.speed --contention --only-async --async-configs dummy:2 --env-steps 20000   # its ceiling
 """
 
