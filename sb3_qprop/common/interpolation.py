@@ -7,7 +7,7 @@ chooses its weight nu from the iteration's own data, as small pure functions.
     g_off = E_replay[grad_a Q_w(s, a)|a=mu(s) grad mu(s)]                              (DPG on replay states)
 
 g_on is unbiased (for eta = 1) with covariance S; g_off has little variance but a bias (the critic's error, and
-the distance between the replay states and the policy's own state distribution). DESIGN's first rule, the nu that
+the distance between the replay states and the policy's own state distribution). The obvious rule, the nu that
 minimises E|g(nu) - g*|^2, fails in practice: |g_off| is often far smaller than |g_on| (at nu = 0.5 the off-policy
 term is a tenth of the step), so that rule shrinks the gradient towards ~0 and calls it accurate, while the
 trust-region step, which rescales its direction to the KL bound, then follows g_off alone. What the step uses is
