@@ -133,3 +133,14 @@ def test_fused_critic_self_check_passes_with_this_torch():
         model.learn(128)
     assert model._fused_critic_works is True
     assert fast_critic.fused_update_problem(model.policy.qf, model.policy.qf_target, model.qf_optimizer, model.tau) is None
+
+
+def test_critic_round_stats_count_the_synchronous_rounds():
+    """Every critic round adds to critic_round_stats (what a benchmark reads for the critic's share of wall-clock)."""
+    model = QProp("MlpPolicy", "Pendulum-v1", n_steps=64, learning_starts=64, qf_updates_ratio=0.5, seed=0)
+    model.learn(3 * 64)
+    stats = model.critic_round_stats
+    assert stats["rounds"] == 3 and stats["round_seconds"] > 0 and stats["wait_seconds"] == 0.0
+    assert model.n_qf_updates == 3 * 32
+    loaded_stats = QProp("MlpPolicy", "Pendulum-v1", n_steps=64).critic_round_stats
+    assert loaded_stats["rounds"] == 0  # a run's timings, not the model's: a new model starts at zero

@@ -113,3 +113,17 @@ def test_non_finite_gradient_in_a_later_adam_step_undoes_the_policy_update(monke
     state = model.actor_optimizer.state_dict()["state"]
     assert state.keys() == optimizer_before.keys()
     assert all(th.equal(state[k][key], optimizer_before[k][key]) for k in state for key in state[k])
+
+
+def test_hyperparameter_changed_between_calls_is_checked_before_training():
+    """train() checks the hyperparameters as they are now: a bad value set on the model raises before anything moves."""
+    model = QProp("MlpPolicy", "Pendulum-v1", n_steps=64, learning_starts=64, seed=0)
+    model.learn(64)
+    params = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    model.target_kl = None  # no early stop: PPO's update only
+    with pytest.raises(ValueError, match="target_kl=None"):
+        model.train()
+    model.target_kl, model.nu = 0.01, 1.5
+    with pytest.raises(ValueError, match="nu must be a float in"):
+        model.train()
+    assert all(th.equal(v, params[k]) for k, v in model.policy.state_dict().items())

@@ -24,6 +24,7 @@ from sb3_qprop.common.interpolation import (
     interpolation_weight,
     mean_and_trace,
 )
+from sb3_qprop.common.nu import AutoNu, FixedNu, ZeroNu, make_nu_rule
 from tests.envs import QuadraticBandit
 
 BATCH = 32
@@ -489,3 +490,32 @@ def test_auto_nu_in_the_fisher_metric():
     _randomise_critic(model)
     model.learn(10 * BATCH, reset_num_timesteps=False)
     assert model._last_nu < 0.05
+
+
+def test_nu_rules_carry_the_running_moments():
+    """The rule is rebuilt from the hyperparameters every iteration: a switch away from "auto" and back keeps its
+    running moments (they are the evidence about the critic gathered so far), and nu = 0 draws no replay state."""
+    moments = RunningMean(0.9)
+    moments.update(GradientMoments(1.0, 2.0, 3.0, 4.0, 5.0))
+    auto = make_nu_rule("auto", 10.0, "euclidean", previous=ZeroNu(moments))
+    assert isinstance(auto, AutoNu) and auto.moments is moments and auto.metric == "euclidean"
+    fixed = make_nu_rule(0.3, 10.0, "euclidean", previous=auto)
+    assert isinstance(fixed, FixedNu) and fixed.nu == 0.3 and fixed.moments is moments
+    zero = make_nu_rule(0.0, 10.0, "euclidean", previous=fixed)
+    assert isinstance(zero, ZeroNu) and not zero.draws_replay_states and zero.moments is moments
+    assert AutoNu(10.0, "fisher").moments.weight == 0.0  # a first "auto" starts afresh
+    with pytest.raises(ValueError, match="Unknown nu metric 'bogus'"):
+        AutoNu(10.0, "bogus")
+
+
+def test_auto_nu_continues_after_a_fixed_nu():
+    """model.nu changed between learn() calls: "auto", then 0.3, then "auto" again averages on from the first round."""
+    model = _bandit_model(nu="auto").learn(3 * BATCH)
+    moments = model._nu_rule.moments
+    weight = moments.weight
+    model.nu = 0.3
+    model.learn(2 * BATCH, reset_num_timesteps=False)
+    assert model._last_nu == 0.3 and model._nu_rule.moments is moments and moments.weight == weight
+    model.nu = "auto"
+    model.learn(BATCH, reset_num_timesteps=False)
+    assert model._nu_rule.moments is moments and moments.weight > weight
