@@ -342,14 +342,25 @@ def test_no_process_after_interrupt(error):
     model.learn(64, reset_num_timesteps=False)  # and training goes on
 
 
+@pytest.fixture
+def restore_sigint():
+    """Put SIGINT's handler back as it was after the test (which sets Python's default one)."""
+    handler = signal.getsignal(signal.SIGINT)
+    yield
+    signal.signal(signal.SIGINT, handler)
+
+
 @pytest.mark.parametrize("twice", [False, True], ids=["once", "twice"])
-def test_interrupt_while_waiting_for_a_round(monkeypatch, twice):
+def test_interrupt_while_waiting_for_a_round(monkeypatch, restore_sigint, twice):
     """
     Ctrl-C while train() waits for a round that would run for minutes: learn() stops at once (the round is terminated,
     not waited for), and the batch held back during the round is in the replay buffer, also when a second Ctrl-C cuts
     the stop short.
     """
     monkeypatch.setattr(SlowInCriticProcess, "main_pid", os.getpid())
+    # Ctrl-C's handler, also where the test runs with SIGINT ignored (a background job of a non-interactive shell
+    # inherits SIG_IGN, and Python then installs no handler): the SIGINT below must raise KeyboardInterrupt
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     interrupted_at = []
     wait = CriticProcess.wait
 
