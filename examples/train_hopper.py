@@ -4,7 +4,7 @@ Train QProp (conservative, trust-region update) on Hopper-v5, evaluate it along 
     python examples/train_hopper.py                     # 200k steps, about 3 minutes on two cores
     python examples/train_hopper.py --no-async-critic   # the critic in the main process (Algorithm 1's order)
     python examples/train_hopper.py --timesteps 1000000 --eta-mode standard
-    python examples/train_hopper.py --nu auto           # hyperparams/qprop.yml's Hopper-v5 setting (biased)
+    python examples/train_hopper.py --nu auto           # the automatic nu of docs/benchmarks/auto_nu.md (biased)
 
 Writes the model, its VecNormalize statistics, the evaluations and a PNG learning curve to --output.
 """
@@ -54,7 +54,7 @@ def make_model(args: argparse.Namespace) -> tuple[QProp, VecNormalize]:
     """:return: the example's model on its training env, and the evaluation env"""
     # The settings of hyperparams/qprop.yml for MuJoCo: the trust-region settings are rl-zoo3's tuned TRPO values,
     # and the critic's are the paper's (see docs/benchmarks/results.md for the comparison with the paper's batch of 1000).
-    # The estimator is the paper's (nu = 0) unless --nu is given; the YAML's Hopper-v5 entry uses --nu auto.
+    # The estimator is the paper's (nu = 0) unless --nu is given.
     env = VecNormalize(make_vec_env(args.env, n_envs=2, seed=args.seed), gamma=0.99)
     eval_env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed + 1000), training=False, norm_reward=False)
     model = QProp(
@@ -68,7 +68,7 @@ def make_model(args: argparse.Namespace) -> tuple[QProp, VecNormalize]:
         learning_starts=5000,
         eta_mode=args.eta_mode,
         policy_update=args.policy_update,
-        # with nu != 0, as hyperparams/qprop.yml's Hopper-v5 entry: nu weighs the mean network only, and the step's
+        # with nu != 0, as measured in docs/benchmarks/auto_nu.md: nu weighs the mean network only, and the step's
         # KL is bounded on the replay states too (docs/benchmarks/auto_nu.md)
         nu=args.nu,
         interpolate_log_std=args.nu == 0,

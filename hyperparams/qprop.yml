@@ -78,21 +78,15 @@ HalfCheetah-v5:
   <<: *mujoco-defaults
   target_kl: 0.04
 
-# Hopper only: the interpolated estimator with the automatic nu (biased: it trades bias for variance; see
-# docs/qprop.md), nu on the mean network, the replay states' KL bounded too. Measured (docs/benchmarks/auto_nu.md,
-# 3 seeds, 300k steps): mean of the eval curve 2352 +- 156 against 1864 +- 374 with nu = 0 (better on every seed)
-# and TRPO's 2270 +- 327; final return 3470 +- 98 against 3021 +- 452 and 3453 +- 100. Not on Walker2d, where the
-# same setting lost (825 +- 244 against 1502 +- 305 with nu = 0), nor on HalfCheetah, where it was level with
-# nu = 0 within a spread of +-800 to +-1200.
-#
-# The metric is the Euclidean one it was measured with. nu_metric 'fisher' (the class default for nu='auto' with
-# TRPO since the third round) gave 2277 +- 97 on Hopper, within the spread (auto_nu.md, third round).
+# Hopper-v5 is Q-Prop proper (nu = 0), as every entry. It held nu: 'auto' (Euclidean metric, nu on the mean
+# network, the replay states' KL bounded) from a measurement in which the replay states included the current batch,
+# counted twice by the rule. With that fixed, the rerun (docs/benchmarks/auto_nu.md, fourth round: 3 seeds, 300k
+# steps, mean of the eval curve) gave Hopper 1995 +- 371 against 2099 +- 430 with nu = 0 and TRPO's 1953 +- 694:
+# no gain left for a biased estimator. On Walker2d "auto" led (1425 +- 547 against 798 +- 67, 1.97 standard errors
+# of the difference), on HalfCheetah it was level (1409 +- 517 against 1535 +- 808); neither clears the two standard
+# errors this file asks of a biased option before it becomes an entry's default. Pass nu: 'auto' to try it.
 Hopper-v5:
   <<: *mujoco-defaults
-  nu: 'auto'
-  nu_metric: 'euclidean'
-  interpolate_log_std: false
-  replay_trust_region: true
 
 Walker2d-v5:
   <<: *mujoco-defaults
