@@ -54,7 +54,8 @@ def make_model(args: argparse.Namespace) -> tuple[QProp, VecNormalize]:
     """:return: the example's model on its training env, and the evaluation env"""
     # The settings of hyperparams/qprop.yml for MuJoCo: the trust-region settings are rl-zoo3's tuned TRPO values,
     # and the critic's are the paper's (see docs/benchmarks/results.md for the comparison with the paper's batch of 1000).
-    # The estimator is the paper's (nu = 0) unless --nu is given.
+    # The estimator is the paper's (nu = 0, and QProp's class default eta_mode, the paper's "conservative") unless
+    # --nu or --eta-mode is given; hyperparams/qprop.yml runs eta_mode "optimal" (docs/benchmarks/optimal_eta.md).
     env = VecNormalize(make_vec_env(args.env, n_envs=2, seed=args.seed), gamma=0.99)
     eval_env = VecNormalize(make_vec_env(args.env, n_envs=1, seed=args.seed + 1000), training=False, norm_reward=False)
     model = QProp(

@@ -30,8 +30,9 @@ default:
   target_kl: null
   # PPO's default networks (QProp's own default actor is the paper's 100-50-25)
   policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh)"
-  # QProp's control variate and critic, as in qprop.yml's default (the paper's, Appendix D)
-  eta_mode: 'conservative'
+  # QProp's control variate and critic, as in qprop.yml's default (the cross-fitted optimal eta; the paper's critic,
+  # Appendix D)
+  eta_mode: 'optimal'
   qf_learning_rate: !!float 1e-3
   qf_batch_size: 64
   qf_updates_ratio: 1.0

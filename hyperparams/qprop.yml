@@ -1,9 +1,18 @@
 # Q-Prop hyperparameters for rl-zoo3: python -m sb3_qprop.zoo train --algo qprop --env <env id>
 #
-# The critic's settings are the paper's everywhere (Gu et al., ICLR 2017, Appendix D): conservative Q-Prop
-# (eta = 1[A_hat A_bar > 0]), critic Q_w trained with Adam (lr 1e-3) on minibatches of 64, one critic step per
-# environment step, replay buffer of 1e6, soft target updates with tau = 0.001 (the paper writes 0.999 for the kept
-# fraction), trust-region update. The network sizes are QProp's defaults, also the paper's: policy mean 100-50-25
+# The critic's settings are the paper's everywhere (Gu et al., ICLR 2017, Appendix D): critic Q_w trained with Adam
+# (lr 1e-3) on minibatches of 64, one critic step per environment step, replay buffer of 1e6, soft target updates
+# with tau = 0.001 (the paper writes 0.999 for the kept fraction), trust-region update. The control variate's weight
+# is not the paper's: eta_mode 'optimal' everywhere (one variance-optimal eta* per batch, in [0, 1], cross-fitted over
+# folds of the batch, so the estimator stays unbiased for any critic), where the paper's Q-Prop, and QProp's class
+# default, is 'conservative' (eta = 1[A_hat A_bar > 0], biased by its dependence on the sampled action). Measured
+# (docs/benchmarks/optimal_eta.md: 300k steps, 3 seeds, mean of the eval curve), 'optimal' against 'conservative':
+# Swimmer 204 against 94, Hopper 2524 against 2099, Walker2d 1333 against 798, HalfCheetah 1238 against 1535 (level
+# within the spreads). Against 'none' (eta = 0, no control variate) it led on Swimmer (204 against 105, 2.0 standard
+# errors) and Hopper (2524 against 2321, 0.6) and trailed on Walker2d (1333 against 1865, 1.5) and HalfCheetah (1238
+# against 1882, 1.4). 'conservative' cleared no unbiased mode anywhere, so it is no entry's default; an entry takes
+# another mode than 'optimal' only where that mode measured two standard errors ahead, and none did. Pass
+# eta_mode: 'conservative' for the paper's estimator. The network sizes are QProp's defaults, also the paper's: policy mean 100-50-25
 # tanh, critic Q_w 100-100 ReLU with the action joined after the first layer.
 #
 # Every environment that TRPO has an entry for takes, for a fair comparison, each key of its TRPO entry that QProp
@@ -38,7 +47,7 @@ default: &qprop-paper
   gae_lambda: 0.97
   policy_update: 'trpo'
   target_kl: 0.01
-  eta_mode: 'conservative'
+  eta_mode: 'optimal'
   qf_learning_rate: !!float 1e-3
   qf_batch_size: 64
   qf_updates_ratio: 1.0

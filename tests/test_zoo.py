@@ -139,9 +139,10 @@ def test_hyperparams_cover_envs(algo):
 
 def test_qprop_hyperparams_are_the_papers_critic_settings():
     entries = load_hyperparams("qprop")
-    # The critic's settings are the paper's everywhere (Appendix D)
+    # The critic's settings are the paper's everywhere (Appendix D); the control variate's weight is the cross-fitted
+    # optimal eta everywhere (measured best against the paper's conservative eta, docs/benchmarks/optimal_eta.md)
     paper = dict(qf_learning_rate=1e-3, qf_batch_size=64, qf_updates_ratio=1.0, buffer_size=1_000_000, tau=0.001)
-    paper.update(eta_mode="conservative", policy_update="trpo")
+    paper.update(eta_mode="optimal", policy_update="trpo")
     for env_id, entry in entries.items():
         assert {key: entry[key] for key in paper} == paper, env_id
     # Other envs: the paper's batch and trust region, QProp's defaults for the CG solve and the value function
