@@ -161,6 +161,32 @@ def test_clip_range_schedule_and_early_stop(tmp_path):
     assert np.all(kls[1e-6] < 0.1 * kls[None]), kls
 
 
+def test_separate_value_fit():
+    """
+    ppo_value_fit="separate": the PPO step moves the actor only, as the combined loss does with vf_coef=0 (V_phi's
+    gradient is then 0, so the joint clipping is the actor's alone), and V_phi is fitted after the step instead.
+    """
+    models, snapshots = {}, {}
+    for fit, vf_coef in (("separate", 0.5), ("combined", 0.0)):
+        snapshots[fit] = _Snapshot()
+        models[fit] = _qprop_ppo(eta_mode="standard", learning_starts=N_STEPS, ppo_value_fit=fit, vf_coef=vf_coef,
+                                 n_value_updates=3, max_grad_norm=0.3)  # fmt: skip
+        models[fit].set_logger(configure(None, ["csv"]))
+        models[fit].learn(N_STEPS, callback=snapshots[fit])  # one iteration
+    before = snapshots["separate"].policy_state
+    separate, combined = models["separate"].policy.state_dict(), models["combined"].policy.state_dict()
+    value_names = [name for name in before if name.startswith(("mlp_extractor.value_net", "value_net"))]
+    actor_names = [name for name, _ in models["separate"].policy.actor_named_parameters()]
+    assert value_names and actor_names
+    for name in actor_names:
+        assert th.equal(separate[name], combined[name]), name
+        assert not th.equal(separate[name], before[name]), name
+    for name in value_names:
+        assert th.equal(combined[name], before[name]), name  # vf_coef 0: the combined step leaves V_phi alone
+    assert any(not th.equal(separate[name], before[name]) for name in value_names)  # the fit after the step
+    assert models["separate"].logger.name_to_value.get("train/value_loss", 0.0) > 0  # logged by the value fit
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
@@ -172,6 +198,7 @@ def test_clip_range_schedule_and_early_stop(tmp_path):
         (dict(max_grad_norm=0.0), "max_grad_norm"),
         (dict(ent_coef=-0.01), "ent_coef"),
         (dict(vf_coef=-1.0), "vf_coef"),
+        (dict(ppo_value_fit="joint"), "ppo_value_fit"),
         (dict(target_kl=None, policy_update="trpo"), "target_kl=None"),
         (dict(nu="auto", nu_metric="fisher"), "nu_metric='fisher'"),
     ],

@@ -198,7 +198,9 @@ class PPOStep(PolicyStep):
         -[mean(min(ratio l, clip(ratio) l)) + c mean(eta Q_w(s, mu_theta(s)))] - ent_coef H + vf_coef MSE(V_phi, R)
 
     (with nu != 0 the on-policy part weighed by 1 - nu and nu c mean_replay[Q_w(s, mu_theta(s))] added, on the
-    minibatch's share of the replay states), gradient norm clipped to ``max_grad_norm`` over actor and V_phi.
+    minibatch's share of the replay states), gradient norm clipped to ``max_grad_norm`` over actor and V_phi. Without
+    ``fit_value_function`` the loss has no V_phi term, the clipping covers the actor only, and V_phi is left to the
+    value fit after the step.
     l = A_hat - eta A_bar, eta and A_bar come from this iteration's critic, computed once for the batch; l is
     standardised per minibatch, as SB3's PPO standardises the advantage, and c is then the same 1 / std, so the first
     minibatch's gradient (ratio 1) is Q-Prop's estimator on it, times c. Across epochs only the ratio changes. The
@@ -212,10 +214,10 @@ class PPOStep(PolicyStep):
     :param target_kl: the approximate KL beyond 1.5 times which the epochs stop (None: no early stop)
     :param normalize_advantage: standardise l per minibatch (of more than one sample)
     :param consistent_scaling: divide the analytic term by the same std (``analytic_scaling="consistent"``)
+    :param fit_value_function: fit V_phi in the loss (``ppo_value_fit="combined"``, SB3's PPO); otherwise the step
+        leaves V_phi alone (``"separate"``)
     :param verbose: print the early stop at verbosity 1 or more
     """
-
-    fits_value_function = True
 
     def __init__(
         self,
@@ -230,9 +232,11 @@ class PPOStep(PolicyStep):
         target_kl: float | None,
         normalize_advantage: bool,
         consistent_scaling: bool,
+        fit_value_function: bool = True,
         verbose: int = 0,
     ):
-        self.optimizers = (actor_optimizer, value_optimizer)
+        self.fits_value_function = fit_value_function
+        self.optimizers = (actor_optimizer, value_optimizer) if fit_value_function else (actor_optimizer,)
         self.scheduled_optimizers = (actor_optimizer,)
         self.n_epochs = n_epochs
         self.batch_size = batch_size
@@ -247,7 +251,7 @@ class PPOStep(PolicyStep):
 
     def __call__(self, problem: PolicyStepProblem, logger: Logger) -> float:
         policy, batch, surrogate = problem.policy, problem.batch, problem.surrogate
-        params = problem.actor_params + policy.value_parameters()
+        params = problem.actor_params + (policy.value_parameters() if self.fits_value_function else [])
         clip_range = self.clip_range
         n_samples = len(batch.advantages)
         n_minibatches = -(-n_samples // self.batch_size)
@@ -271,9 +275,11 @@ class PPOStep(PolicyStep):
                 )
                 objective, distribution = minibatch_surrogate(clip_range)
                 log_ratio = distribution.log_prob(minibatch.actions) - minibatch.old_log_prob
-                value_loss = F.mse_loss(minibatch.returns, policy.predict_values(minibatch.observations).flatten())
                 entropy_loss = -distribution.entropy().mean()  # type: ignore[union-attr]
-                loss = -objective + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+                loss = -objective + self.ent_coef * entropy_loss
+                if self.fits_value_function:
+                    value_loss = F.mse_loss(minibatch.returns, policy.predict_values(minibatch.observations).flatten())
+                    loss = loss + self.vf_coef * value_loss
                 with th.no_grad():
                     # http://joschu.net/blog/kl-approx.html, as SB3's PPO
                     approx_kl = ((th.exp(log_ratio) - 1) - log_ratio).mean().item()
@@ -292,13 +298,15 @@ class PPOStep(PolicyStep):
                     optimizer.step()
                     optimizer.zero_grad(set_to_none=True)
                 losses["pg"].append(-objective.item())
-                losses["value"].append(value_loss.item())
+                if self.fits_value_function:
+                    losses["value"].append(value_loss.item())
                 losses["entropy"].append(entropy_loss.item())
                 losses["clip"].append(th.mean((th.abs(th.exp(log_ratio.detach()) - 1) > clip_range).float()).item())
             if not continue_training:
                 break
         logger.record("train/policy_gradient_loss", float(np.mean(losses["pg"])) if losses["pg"] else 0.0)
-        logger.record("train/value_loss", float(np.mean(losses["value"])) if losses["value"] else 0.0)
+        if self.fits_value_function:
+            logger.record("train/value_loss", float(np.mean(losses["value"])) if losses["value"] else 0.0)
         logger.record("train/entropy_loss", float(np.mean(losses["entropy"])) if losses["entropy"] else 0.0)
         logger.record("train/clip_fraction", float(np.mean(losses["clip"])) if losses["clip"] else 0.0)
         logger.record("train/approx_kl", float(np.mean(losses["kl"])))

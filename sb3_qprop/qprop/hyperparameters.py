@@ -13,6 +13,7 @@ if TYPE_CHECKING:
 
 POLICY_UPDATES = ("trpo", "adam", "ppo")
 ANALYTIC_SCALINGS = ("consistent", "original")
+PPO_VALUE_FITS = ("combined", "separate")
 
 
 def check_hyperparameters(model: "QProp") -> None:
@@ -24,6 +25,7 @@ def check_hyperparameters(model: "QProp") -> None:
         "eta_mode": ETA_MODES,
         "policy_update": POLICY_UPDATES,
         "analytic_scaling": ANALYTIC_SCALINGS,
+        "ppo_value_fit": PPO_VALUE_FITS,
         "nu_metric": (None, *NU_METRICS),
     }
     for name, allowed in choices.items():

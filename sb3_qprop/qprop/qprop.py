@@ -102,6 +102,9 @@ class QProp(OnPolicyAlgorithm):
     :param ent_coef: For ``policy_update="ppo"``: entropy coefficient of the loss
     :param vf_coef: For ``policy_update="ppo"``: value-function coefficient of the loss
     :param max_grad_norm: For ``policy_update="ppo"``: the maximum norm of the loss's gradient (actor and V_phi)
+    :param ppo_value_fit: For ``policy_update="ppo"``: ``"combined"`` fits V_phi in PPO's loss (``vf_coef``, one
+        gradient clipping with the actor's), as SB3's PPO; ``"separate"`` leaves it out of the loss and fits it after
+        the policy step, as the other updates do (``n_value_updates`` epochs of minibatches, at ``learning_rate``)
     :param normalize_advantage: Standardise the learning signal l = A_hat - eta A_bar
     :param analytic_scaling: With ``normalize_advantage``: ``"consistent"`` divides the analytic term by the same std
         (unbiased); ``"original"`` leaves it undivided, as the authors' code did (biased towards DDPG; Tucker et al., 2018)
@@ -179,6 +182,7 @@ class QProp(OnPolicyAlgorithm):
         ent_coef: float = 0.0,
         vf_coef: float = 0.5,
         max_grad_norm: float = 0.5,
+        ppo_value_fit: str = "combined",
         normalize_advantage: bool = True,
         analytic_scaling: str = "consistent",
         qf_learning_rate: float = 1e-3,
@@ -232,6 +236,7 @@ class QProp(OnPolicyAlgorithm):
         self.ent_coef = ent_coef
         self.vf_coef = vf_coef
         self.max_grad_norm = max_grad_norm
+        self.ppo_value_fit = ppo_value_fit
         self.normalize_advantage = normalize_advantage
         self.analytic_scaling = analytic_scaling
         self.qf_learning_rate = qf_learning_rate
@@ -708,7 +713,8 @@ class QProp(OnPolicyAlgorithm):
             self.target_kl,
             self.normalize_advantage,
             self.analytic_scaling == "consistent",
-            self.verbose,
+            fit_value_function=self.ppo_value_fit == "combined",
+            verbose=self.verbose,
         )
 
     def _fit_value_function(self) -> list[float]:
