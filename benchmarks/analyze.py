@@ -12,7 +12,9 @@ in two folders is refused), and writes into ``--out``:
   mean ± std over seeds), the mean of the evaluation curve (see below, mean ± std over seeds), final return (mean of
   each seed's last 3 evals, mean ± std over seeds), and the env steps and training episodes to first cross the env's
   threshold (Gu et al., 2017, Table 1), mean ± std over the seeds that crossed, with "n/N crossed" or "not reached";
-  then the aggregate over envs (see below);
+  with ``--diagnostics KEY ...`` a table of those training diagnostics (run.py's ``train_log``: e.g.
+  ``train/corr_adv_taylor``, each run's mean over its iterations, mean ± std over seeds); then the aggregate over
+  envs (see below);
 - ``results.md``: the same header and tables, with the figures;
 - ``summary.csv``: the table's numbers, one row per (env, method);
 - ``aggregate.json`` and ``aggregate.csv``: the aggregate over envs.
@@ -794,6 +796,40 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
             writer.writerow({key: ("" if row[key] is None else row[key]) for key in fields})
 
 
+def run_diagnostic(result: dict[str, Any], key: str) -> float | None:
+    """:return: the mean over a run's iterations of a ``train_log`` key (run.py's ``TRAIN_LOG_KEYS``), None where the
+    run did not log it"""
+    values = [value for value in (result.get("train_log") or {}).get(key, []) if value is not None]
+    return float(np.mean(values)) if values else None
+
+
+def diagnostics_markdown(results: list[dict[str, Any]], keys: Sequence[str]) -> str:
+    """
+    :return: a table, one row per env and method, one column per ``train_log`` key: the mean over seeds of each
+        run's mean over its iterations, ± the std over seeds, and how many runs logged it ("-" where none did)
+    """
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for result in results:
+        groups[(result["env"], method_of(result))].append(result)
+    names = [key.split("/", 1)[-1] for key in keys]
+    lines = [
+        "## Training diagnostics",
+        "",
+        "Per run the mean over its iterations of the logged value (the run's `train_log`), then the mean ± std over "
+        "the runs that logged it (their number in brackets).",
+        "",
+        "| Env | Method | " + " | ".join(f"`{name}`" for name in names) + " |",
+        "|---|---|" + "---:|" * len(keys),
+    ]
+    for (env, method), runs in sorted(groups.items(), key=lambda item: (item[0][0], method_sort_key(item[0][1]))):
+        cells = []
+        for key in keys:
+            values = [value for value in (run_diagnostic(run, key) for run in runs) if value is not None]
+            cells.append(f"{np.mean(values):.3g} ± {std(values):.2g} ({len(values)})" if values else "-")
+        lines.append(f"| {env} | {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def analyze(
     results_dirs: Path | Sequence[Path],
     out: Path,
@@ -801,6 +837,7 @@ def analyze(
     overrides: dict[str, float] | None = None,
     references: dict[str, tuple[float, float]] | None = None,
     reps: int = BOOTSTRAP_REPS,
+    diagnostics: Sequence[str] = (),
 ) -> list[Path]:
     """
     Write figures, ``table.md``, ``results.md``, ``summary.csv``, ``aggregate.json`` and ``aggregate.csv`` for the
@@ -809,6 +846,7 @@ def analyze(
     :param overrides: reward thresholds (see :func:`threshold_for`)
     :param references: normalisation of the aggregate (see :func:`reference_scores`)
     :param reps: bootstrap resamples of the aggregate's intervals
+    :param diagnostics: ``train_log`` keys for a table of training diagnostics (:func:`diagnostics_markdown`)
     :return: the written files
     """
     results = load_results(results_dirs)
@@ -845,6 +883,8 @@ def analyze(
         tables += ["## Results (Table 1 form)", "", markdown_table(main_rows), ""]
     if any(row["variant"] for row in rows):
         tables += ["## Ablation (variants, with the plain runs of the same envs)", "", markdown_table(variant_rows), ""]
+    if diagnostics:
+        tables += [diagnostics_markdown(results, diagnostics)]
     summary = aggregate(results, references, reps)
     tables.append(aggregate_markdown(summary))
     head = header(results, band, overrides)
@@ -913,6 +953,14 @@ def main(argv: list[str] | None = None) -> int:
         "--bootstrap-reps", type=int, default=BOOTSTRAP_REPS, help="bootstrap resamples of the aggregate's intervals"
     )
     parser.add_argument(
+        "--diagnostics",
+        nargs="+",
+        default=[],
+        metavar="KEY",
+        help="add a table of these train_log keys (run.py's TRAIN_LOG_KEYS, e.g. train/corr_adv_taylor), mean over "
+        "iterations, then over seeds",
+    )
+    parser.add_argument(
         "--relativise",
         nargs="+",
         type=Path,
@@ -928,7 +976,15 @@ def main(argv: list[str] | None = None) -> int:
             print(path)
         return 0
     try:
-        written = analyze(args.results, args.out, args.band, dict(args.threshold), dict(args.reference), args.bootstrap_reps)
+        written = analyze(
+            args.results,
+            args.out,
+            args.band,
+            dict(args.threshold),
+            dict(args.reference),
+            args.bootstrap_reps,
+            args.diagnostics,
+        )
     except ValueError as error:  # a run with different results in two folders
         raise SystemExit(str(error)) from error
     for path in written:

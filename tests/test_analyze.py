@@ -256,3 +256,30 @@ def test_against_rliable() -> None:
     _, intervals = library.get_interval_estimates({"x,y": (x, y)}, metrics.probability_of_improvement, reps=5000)
     ours = analyze.bootstrap_interval(analyze.probability_of_improvement, [x, y], reps=5000)
     assert ours == pytest.approx(intervals["x,y"][:, 0], abs=0.03)
+
+
+def test_diagnostics_table() -> None:
+    """The training diagnostics: per env and method, the mean over seeds of each run's mean over iterations."""
+    runs = []
+    for seed, corr in enumerate([[0.1, 0.3], [0.2, None, 0.4]]):  # run means 0.2 and 0.3
+        run = make_result("qprop", "Hopper-v5", seed)
+        run["train_log"] = {"train/corr_adv_taylor": corr, "train/clip_fraction": [None] * len(corr)}
+        runs.append(run)
+    runs.append(make_result("trpo", "Hopper-v5", 0))  # no train_log at all
+    assert analyze.run_diagnostic(runs[1], "train/corr_adv_taylor") == pytest.approx(0.3)
+    assert analyze.run_diagnostic(runs[2], "train/corr_adv_taylor") is None
+    table = analyze.diagnostics_markdown(runs, ["train/corr_adv_taylor", "train/clip_fraction"])
+    rows = {line.split("|")[2].strip(): line for line in table.splitlines() if line.startswith("| Hopper-v5")}
+    assert rows.keys() == {"qprop", "trpo"}
+    cells = [cell.strip() for cell in rows["qprop"].split("|")[3:5]]
+    assert cells == [f"0.25 ± {np.std([0.2, 0.3], ddof=1):.2g} (2)", "-"]
+    assert [cell.strip() for cell in rows["trpo"].split("|")[3:5]] == ["-", "-"]
+
+
+def test_diagnostics_in_report(results: Path, out: Path, tmp_path: Path) -> None:
+    """--diagnostics adds the table to table.md and results.md; without it the reports have none."""
+    assert analyze.main(["--results", str(results), "--out", str(tmp_path), "--bootstrap-reps", "50",
+                         "--diagnostics", "train/corr_adv_taylor"]) == 0  # fmt: skip
+    for name in ("table.md", "results.md"):
+        assert "## Training diagnostics" in (tmp_path / name).read_text()
+        assert "## Training diagnostics" not in (out / name).read_text()
