@@ -63,8 +63,9 @@ METHODS = ["qprop", "trpo", "ppo", "qprop-paper-code"]
 #: The grid, in launch order: (algorithms, envs) of each run.py command; each command runs seed-major.
 PLAN = [(["trpo", "ppo"], LAUNCH_ENVS), (["qprop"], LAUNCH_ENVS), (["qprop-paper-code"], ["HalfCheetah-v5", "Humanoid-v5"])]
 #: The run.py variant of the qprop-paper-code line (runs named qprop-paper-code_<env>_s<seed>): the original code's
-#: weighting of the analytic term (biased) with the paper's conservative eta, whatever eta qprop.yml holds
-PAPER_CODE_VARIANT = "\"paper-code=analytic_scaling:'original' eta_mode:'conservative'\""
+#: weighting of the analytic term and its order of critic training (both biased), with the paper's conservative eta,
+#: whatever eta qprop.yml holds
+PAPER_CODE_VARIANT = "\"paper-code=analytic_scaling:'original' critic_order:'original' eta_mode:'conservative'\""
 #: The run.py options shared by the grid's commands.
 GRID_OPTIONS = (
     f"--seeds {' '.join(map(str, SEEDS))} --steps {STEPS} --eval-freq {EVAL_FREQ} --results benchmarks/results/table1 "
@@ -545,7 +546,7 @@ def progress_markdown(results: list[dict[str, Any]], results_dir: Path | None) -
         "```bash",
     ]
     for algos, envs in PLAN:
-        if algos == ["qprop-paper-code"]:  # QProp's variant "paper-code": the original code's scaling, the paper's eta
+        if algos == ["qprop-paper-code"]:  # QProp's variant "paper-code": the original code's scaling and order
             variant = f"--variants {PAPER_CODE_VARIANT}"
             lines.append(f"python -m benchmarks.run --algos qprop --envs {' '.join(envs)} {variant} {GRID_OPTIONS}")
         else:

@@ -33,6 +33,7 @@ def test_dict_observations_refused():
         (dict(eta_mode="adaptive"), "eta_mode"),
         (dict(policy_update="a2c"), "policy_update"),
         (dict(analytic_scaling="half"), "analytic_scaling"),
+        (dict(critic_order="after"), "critic_order"),
         (dict(qf_batch_size=2000, buffer_size=1000), "qf_batch_size"),
         (dict(qf_updates_ratio=-0.5), "qf_updates_ratio"),
         (dict(target_kl=0.0), "target_kl"),

@@ -1,8 +1,11 @@
 """Every variant and update runs, logs what it should, and works with several envs and VecNormalize."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.vec_env import SubprocVecEnv, VecNormalize
@@ -88,6 +91,46 @@ def test_original_scaling_weights_analytic_term_more():
     # log_std gets no gradient from the analytic term, so it must agree; the mean network's must not
     assert th.allclose(grads["consistent"]["log_std"], grads["original"]["log_std"])
     assert not th.allclose(grads["consistent"]["action_net.weight"], grads["original"]["action_net.weight"])
+
+
+@pytest.mark.parametrize("critic_order", ["critic_first", "original"])
+def test_critic_order(critic_order):
+    """
+    critic_order="original" (the authors' code): A_bar and eta come from the critic as it was before the iteration's
+    critic round, the analytic term from the critic after it; "critic_first" takes all of them from the trained one.
+    """
+    model = QProp("MlpPolicy", "Pendulum-v1", eta_mode="standard", critic_order=critic_order, seed=0, **SMALL)
+    batches = []  # (the batch's A_bar, A_bar from the critic before this round, A_bar from the current critic)
+    critics = {}
+
+    class RoundWatcher(BaseCallback):
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:  # before train(): the critic of the last round
+            critics["before"] = copy.deepcopy(self.model.policy.qf)
+
+    original_policy_batch = model._policy_batch
+
+    def policy_batch(rollout_data, eta_mode, critic=None):
+        batch = original_policy_batch(rollout_data, eta_mode, critic)
+        observations, actions = rollout_data.observations, rollout_data.actions
+        batches.append((
+            batch.taylor_advantages,
+            model.policy.taylor_advantage(observations, actions, critics["before"]),
+            model.policy.taylor_advantage(observations, actions),
+        ))  # fmt: skip
+        return batch
+
+    model._policy_batch = policy_batch
+    model.learn(192, callback=RoundWatcher())  # 3 iterations, a critic round in each
+    assert len(batches) == 3 and model.n_qf_updates == 3 * 32
+    first_batch, second, third = batches
+    # the first iteration: eta off in the original order (no critic round before it), on in Algorithm 1's
+    assert bool((first_batch[0] == 0).all()) == (critic_order == "original")
+    for taylor, before, current in (second, third):
+        assert not th.allclose(before, current)  # the round moved the critic
+        assert th.equal(taylor, before if critic_order == "original" else current)
 
 
 def test_tensorboard_and_progress_bar(tmp_path):

@@ -14,6 +14,7 @@ if TYPE_CHECKING:
 POLICY_UPDATES = ("trpo", "adam", "ppo")
 ANALYTIC_SCALINGS = ("consistent", "original")
 PPO_VALUE_FITS = ("combined", "separate")
+CRITIC_ORDERS = ("critic_first", "original")
 
 
 def check_hyperparameters(model: "QProp") -> None:
@@ -26,6 +27,7 @@ def check_hyperparameters(model: "QProp") -> None:
         "policy_update": POLICY_UPDATES,
         "analytic_scaling": ANALYTIC_SCALINGS,
         "ppo_value_fit": PPO_VALUE_FITS,
+        "critic_order": CRITIC_ORDERS,
         "nu_metric": (None, *NU_METRICS),
     }
     for name, allowed in choices.items():

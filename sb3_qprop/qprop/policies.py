@@ -158,17 +158,19 @@ class QPropPolicy(ActorCriticPolicy):
         features = super(ActorCriticPolicy, self).extract_features(obs, self.pi_features_extractor)
         return self.action_net(self.mlp_extractor.forward_actor(features))
 
-    def taylor_advantage(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    def taylor_advantage(self, obs: th.Tensor, actions: th.Tensor, qf: nn.Module | None = None) -> th.Tensor:
         """
         :param obs: states s
         :param actions: actions a taken in them
+        :param qf: the critic Q_w (default: the policy's ``qf``)
         :return: A_bar = grad_a Q_w(s, a)|_{a=mu(s)} . (a - mu(s)) (Eq. 8): the first-order Taylor expansion of the
-            critic ``qf`` around the policy's mean action, the control variate's term; no gradient flows to the actor
+            critic around the policy's mean action, the control variate's term; no gradient flows to the actor
         """
+        qf = self.qf if qf is None else qf
         with th.no_grad():
             mean_actions = self.mean_actions(obs)
         mean_actions.requires_grad_(True)
-        action_gradient = th.autograd.grad(self.qf(obs, mean_actions).sum(), mean_actions)[0]
+        action_gradient = th.autograd.grad(qf(obs, mean_actions).sum(), mean_actions)[0]
         return taylor_advantage(action_gradient, actions, mean_actions.detach())
 
     def _get_constructor_parameters(self) -> dict[str, Any]:

@@ -108,6 +108,10 @@ class QProp(OnPolicyAlgorithm):
     :param normalize_advantage: Standardise the learning signal l = A_hat - eta A_bar
     :param analytic_scaling: With ``normalize_advantage``: ``"consistent"`` divides the analytic term by the same std
         (unbiased); ``"original"`` leaves it undivided, as the authors' code did (biased towards DDPG; Tucker et al., 2018)
+    :param critic_order: ``"critic_first"`` (Algorithm 1): the critic trains on the batch first, then A_bar, eta and
+        the analytic term all come from it; ``"original"``, the authors' code's order: A_bar and eta from the critic
+        before the iteration's critic training, the analytic term from the critic after it (biased: the control
+        variate cancels only when both terms come from one Q_w)
     :param qf_learning_rate: Adam learning rate of the critic Q_w (paper: 1e-3 or 1e-4)
     :param qf_batch_size: Minibatch size of the critic (paper: 64)
     :param qf_updates_ratio: Critic gradient steps per collected env step (paper: 0.1, 0.5, 1.0)
@@ -185,6 +189,7 @@ class QProp(OnPolicyAlgorithm):
         ppo_value_fit: str = "combined",
         normalize_advantage: bool = True,
         analytic_scaling: str = "consistent",
+        critic_order: str = "critic_first",
         qf_learning_rate: float = 1e-3,
         qf_batch_size: int = 64,
         qf_updates_ratio: float = 1.0,
@@ -239,6 +244,7 @@ class QProp(OnPolicyAlgorithm):
         self.ppo_value_fit = ppo_value_fit
         self.normalize_advantage = normalize_advantage
         self.analytic_scaling = analytic_scaling
+        self.critic_order = critic_order
         self.qf_learning_rate = qf_learning_rate
         self.qf_batch_size = qf_batch_size
         self.qf_updates_ratio = qf_updates_ratio
@@ -560,17 +566,18 @@ class QProp(OnPolicyAlgorithm):
 
     # ------------------------------------------------------------------ 2. the control variate (Eq. 7-9) and nu (Eq. 17)
 
-    def _policy_batch(self, rollout_data: RolloutBufferSamples, eta_mode: str) -> PolicyBatch:
+    def _policy_batch(self, rollout_data: RolloutBufferSamples, eta_mode: str, critic: nn.Module | None = None) -> PolicyBatch:
         """
         The batch with A_bar (Eq. 8) from the current critic and eta (Section 3.2; for ``"optimal"`` cross-fitted over
         ``OPTIMAL_ETA_FOLDS`` contiguous folds of the batch, which must then be in time order, :meth:`_time_ordered`).
 
         :param rollout_data: the batch from the rollout buffer
         :param eta_mode: the control variate (``"none"``: A_bar = 0 and eta = 0)
+        :param critic: the critic of A_bar (default: the current one, ``policy.qf``)
         """
         observations, actions, advantages = rollout_data.observations, rollout_data.actions, rollout_data.advantages
         no_critic = eta_mode == "none"
-        taylor_adv = th.zeros_like(advantages) if no_critic else self.policy.taylor_advantage(observations, actions)
+        taylor_adv = th.zeros_like(advantages) if no_critic else self.policy.taylor_advantage(observations, actions, critic)
         if eta_mode == "optimal":
             eta = cross_fitted_eta(advantages, taylor_adv, OPTIMAL_ETA_FOLDS).per_sample
         else:
@@ -649,13 +656,14 @@ class QProp(OnPolicyAlgorithm):
 
         return rule(th.stack(on_policy), th.stack(off_policy), dual, self.logger)
 
-    def _batch_and_surrogate(self, eta_mode: str) -> tuple[PolicyBatch, Surrogate]:
+    def _batch_and_surrogate(self, eta_mode: str, batch_critic: nn.Module | None = None) -> tuple[PolicyBatch, Surrogate]:
         """
         The batch of this iteration with its control variate, and the surrogate on it: with the off-policy term (Eq. 17)
         once the critic is trained and the nu rule draws replay states, from the batches before this one. Chooses this
         iteration's nu (``_last_nu``) by the rule of the hyperparameters as they are now (``_nu_rule``).
 
         :param eta_mode: the control variate of this iteration (``"none"`` until the critic has trained)
+        :param batch_critic: the critic of A_bar and eta (default: the current one, also the analytic term's)
         :return: the batch, and the surrogate with its nu and replay states
         """
         # the nu rule of the hyperparameters as they are now (nu="auto" continues its running moments);
@@ -666,7 +674,7 @@ class QProp(OnPolicyAlgorithm):
         critic_trained = self._n_qf_updates > 0
         if eta_mode == "optimal" or (rule.n_segments > 1 and critic_trained):
             rollout_data = self._time_ordered()  # the folds and segments are then time segments
-        batch = self._policy_batch(rollout_data, eta_mode)
+        batch = self._policy_batch(rollout_data, eta_mode, batch_critic)
         surrogate = Surrogate.of_batch(
             self.policy,
             batch,
@@ -748,13 +756,18 @@ class QProp(OnPolicyAlgorithm):
         policy_step = self._policy_step()
         self._update_learning_rate([self.policy.optimizer, *policy_step.scheduled_optimizers])
 
-        # 1. The critic first, so that A_bar and the analytic term come from the same Q_w (docs: "What differs...").
+        # 1. The critic first, so that A_bar and the analytic term come from the same Q_w (docs: "What differs...");
+        # with critic_order="original", A_bar and eta come from the critic as it was before this round.
+        original_order = self.critic_order == "original"
+        batch_critic = copy.deepcopy(self.policy.qf) if original_order else None
+        critic_trained_before = self._n_qf_updates > 0
         report = self._critic_runner.before_policy_step(self.replay_buffer, self._due_critic_round)
         self._record_critic_round(report, log=True)
 
         # 2. The control variate on the batch, and nu.
-        eta_mode = self.eta_mode if self._n_qf_updates > 0 else "none"  # off until the critic has trained
-        batch, surrogate = self._batch_and_surrogate(eta_mode)
+        critic_trained = critic_trained_before if original_order else self._n_qf_updates > 0
+        eta_mode = self.eta_mode if critic_trained else "none"  # off until the critic (of A_bar) has trained
+        batch, surrogate = self._batch_and_surrogate(eta_mode, batch_critic)
 
         # 3. The policy step on the surrogate.
         replay_observations = surrogate.replay_observations
