@@ -119,9 +119,11 @@ def test_fused_critic_falls_back_to_autograd(monkeypatch, break_op):
         warnings.simplefilter("always")
         model.learn(192)
         model.learn(64, reset_num_timesteps=False)
-    messages = [str(warning.message) for warning in caught if "fused critic" in str(warning.message)]
+    fused_warnings = [warning for warning in caught if "fused critic" in str(warning.message)]
+    messages = [str(warning.message) for warning in fused_warnings]
     assert len(messages) == 1, messages
     assert "trained with autograd instead" in messages[0]
+    assert fused_warnings[0].filename == __file__  # it points at the user's learn(), not inside the libraries
     assert model.n_qf_updates == reference.n_qf_updates == 4 * 32
     _assert_same(model.policy.state_dict(), reference.policy.state_dict())
 

@@ -470,8 +470,9 @@ def test_auto_nu_skips_non_finite_moments(monkeypatch):
         return g_on, g_off, moments._replace(cross=float("nan"))
 
     monkeypatch.setattr(nu_module, "gradient_moments", non_finite)
-    with pytest.warns(RuntimeWarning, match="non-finite gradient moments"):
+    with pytest.warns(RuntimeWarning, match="non-finite gradient moments") as caught:
         model.learn(BATCH, reset_num_timesteps=False)
+    assert caught[0].filename == __file__  # it points at the user's learn(), not inside the libraries
     assert model._last_nu == 0.0
     assert model._nu_rule.moments is moments
     assert np.array_equal(moments.average, average) and moments.weight == weight

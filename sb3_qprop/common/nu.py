@@ -16,6 +16,7 @@ import torch as th
 from stable_baselines3.common.logger import Logger
 
 from sb3_qprop.common.interpolation import RunningMean, gradient_moments, interpolation_weight
+from sb3_qprop.common.utils import user_stacklevel
 
 #: the metrics of nu="auto"
 NU_METRICS = ("euclidean", "fisher")
@@ -129,7 +130,7 @@ class AutoNu(NuRule):
                 f"nu='auto': non-finite gradient moments {moments}, nu = 0 for this iteration (the average of the "
                 "moments is left as it was)",
                 RuntimeWarning,
-                stacklevel=2,
+                stacklevel=user_stacklevel(),
             )
             logger.record("train/off_policy_share", 0.0)
             return 0.0

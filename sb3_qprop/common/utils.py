@@ -1,10 +1,30 @@
 """Small helpers shared by the algorithm and its parts: flat gradients, checks of values and hyperparameters."""
 
+import inspect
+import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import stable_baselines3
 import torch as th
 from torch import nn
+
+#: The packages whose frames a warning skips to point at the user's code (see :func:`user_stacklevel`).
+_LIBRARY_DIRS = tuple(f"{folder}{os.sep}" for folder in (Path(stable_baselines3.__file__).parent, Path(__file__).parents[1]))
+
+
+def user_stacklevel() -> int:
+    """
+    :return: the ``stacklevel`` for ``warnings.warn`` called by the caller of this function that points at the first
+        frame outside sb3_qprop and Stable-Baselines3: the user's call (``learn()``, say), as pandas' warnings do
+    """
+    frame = inspect.currentframe()
+    frame = frame.f_back if frame is not None else None  # the function that warns, at stacklevel 1
+    level = 1
+    while frame is not None and frame.f_code.co_filename.startswith(_LIBRARY_DIRS):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def flat(tensors: list[th.Tensor]) -> th.Tensor:

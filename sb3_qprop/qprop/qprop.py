@@ -48,7 +48,7 @@ from sb3_qprop.common.interpolation import batched_conjugate_gradient
 from sb3_qprop.common.nu import AUTO_NU_FISHER_STATES, NuRule, make_nu_rule
 from sb3_qprop.common.policy_step import AdamStep, PolicyStep, PolicyStepProblem, PPOStep, TrustRegionStep
 from sb3_qprop.common.surrogate import PolicyBatch, Surrogate
-from sb3_qprop.common.utils import check_finite, evenly_spaced, flat_gradient, gradients, is_weight
+from sb3_qprop.common.utils import check_finite, evenly_spaced, flat_gradient, gradients, is_weight, user_stacklevel
 from sb3_qprop.qprop.hyperparameters import check_batch_size, check_hyperparameters
 from sb3_qprop.qprop.policies import MlpPolicy, QPropPolicy
 
@@ -560,7 +560,7 @@ class QProp(OnPolicyAlgorithm):
                 warnings.warn(
                     f"QProp: the fused critic update does not work with torch {th.__version__} ({problem}); the critic "
                     "is trained with autograd instead (the same updates, slower). Pass fused_critic=False to silence this.",
-                    stacklevel=3,
+                    stacklevel=user_stacklevel(),
                 )
         return self._fused_critic_works
 
