@@ -499,30 +499,69 @@ def constraints_markdown(results: list[dict[str, Any]], path: Path = CONSTRAINTS
 
 
 #: How a pending run's CPU seconds are estimated: from the CPU seconds per 1M steps of the finished runs that share
-#: the first of these with it (a test of the finished run's (method, env) and the pending run's).
-BASES: dict[str, Callable[[tuple[str, str], tuple[str, str]], bool]] = {
-    "the same method and domain": lambda done, pending: done == pending,
-    "the other methods on the domain": lambda done, pending: done[1] == pending[1],
-    "the method on the other domains": lambda done, pending: done[0] == pending[0],
-    "all finished runs": lambda done, pending: True,
+#: the first of these with it (a test of the finished run's key and the pending run's), among the grid's own runs by
+#: (method, env), the runs of the other grids (``--throughput-records``) by (algorithm, env), or both by (algorithm,
+#: env).
+BASES: dict[str, tuple[str, Callable[[tuple[str, str], tuple[str, str]], bool]]] = {
+    "the same method and domain": ("grid", lambda done, pending: done == pending),
+    "the same algorithm and domain in the other grids": ("other", lambda done, pending: done == pending),
+    "the other algorithms on the domain": ("both", lambda done, pending: done[1] == pending[1]),
+    "the algorithm on the other domains": ("both", lambda done, pending: done[0] == pending[0]),
+    "all finished runs": ("both", lambda done, pending: True),
 }
+#: Other grids whose runs (same machine, same package versions) estimate the cost of a step where this grid has no
+#: finished run of the algorithm and domain yet: the 300k comparisons of the optimal eta and of the PPO update.
+THROUGHPUT_RECORDS = [DOCS / "optimal_eta" / "runs", DOCS / "ppo_update" / "runs"]
 
 
-def estimate_cpu_seconds(name: str, per_million: dict[tuple[str, str], list[float]]) -> tuple[float | None, str]:
+def cpu_per_million(results: list[dict[str, Any]], by_algo: bool = False) -> dict[tuple[str, str], list[float]]:
+    """
+    :param by_algo: key the runs by their algorithm (``qprop`` for any QProp variant), not by their method
+    :return: the CPU seconds per 1M env steps of the finished runs, by (method or algorithm, env)
+    """
+    per_million: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for result in results:
+        if result.get("cpu_time_s") and result.get("trained_timesteps"):
+            key = (result["algo"], result["env"]) if by_algo else name_domain(result["name"])
+            per_million[key].append(result["cpu_time_s"] / result["trained_timesteps"] * 1e6)
+    return per_million
+
+
+def estimate_cpu_seconds(
+    name: str,
+    per_million: dict[tuple[str, str], list[float]],
+    other_grids: dict[tuple[str, str], list[float]] | None = None,
+) -> tuple[float | None, str]:
     """
     :param name: a run of the grid
-    :param per_million: the CPU seconds per 1M env steps of the finished runs, by (method, env)
+    :param per_million: the CPU seconds per 1M env steps of the grid's finished runs, by (method, env)
+    :param other_grids: the same of the other grids' runs, by (algorithm, env) (:func:`cpu_per_million`)
     :return: the run's estimated CPU seconds (None without any finished run) and its basis (a key of :data:`BASES`)
     """
-    for basis, shares in BASES.items():
-        values = [v for key, vs in per_million.items() if shares(key, name_domain(name)) for v in vs]
+    method, env = name_domain(name)
+    algo = "qprop" if method.startswith("qprop") else method
+    both: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for (grid_method, grid_env), values in per_million.items():
+        both["qprop" if grid_method.startswith("qprop") else grid_method, grid_env] += values
+    for key, values in (other_grids or {}).items():
+        both[key] += values
+    sources = {"grid": (per_million, (method, env)), "other": (other_grids or {}, (algo, env)), "both": (both, (algo, env))}
+    for basis, (source_name, shares) in BASES.items():
+        source, pending = sources[source_name]
+        values = [v for key, vs in source.items() if shares(key, pending) for v in vs]
         if values:
             return float(np.mean(values)) * STEPS / 1e6, basis
     return None, "no finished run"
 
 
-def progress_markdown(results: list[dict[str, Any]], results_dir: Path | None) -> str:
-    """:return: the grid in launch order (done, running, pending), its throughput and the core-hours left"""
+def progress_markdown(
+    results: list[dict[str, Any]], results_dir: Path | None, other_results: list[dict[str, Any]] | None = None
+) -> str:
+    """
+    :param other_results: finished runs of other grids on this machine, for the cost of the pending runs whose
+        algorithm and domain the grid has not run yet
+    :return: the grid in launch order (done, running, pending), its throughput and the core-hours left
+    """
     done = {r["name"]: r for r in results}
     names = grid_names()
     running = set()
@@ -532,10 +571,8 @@ def progress_markdown(results: list[dict[str, Any]], results_dir: Path | None) -
             for p in (results_dir / "runs").iterdir()
             if p.is_dir() and not (p / "result.json").is_file() and p.name not in done
         }
-    per_million: dict[tuple[str, str], list[float]] = defaultdict(list)
-    for result in results:
-        if result.get("cpu_time_s") and result.get("trained_timesteps"):
-            per_million[name_domain(result["name"])].append(result["cpu_time_s"] / result["trained_timesteps"] * 1e6)
+    per_million = cpu_per_million(results)
+    other_grids = cpu_per_million(other_results or [], by_algo=True)
 
     lines = [
         f"The grid: {len(DOMAINS)} domains x 3 methods (qprop, trpo, ppo) x {len(SEEDS)} seeds, and qprop-paper-code on "
@@ -584,7 +621,7 @@ def progress_markdown(results: list[dict[str, Any]], results_dir: Path | None) -
         ):
             steps_per_s = [rate for rate, r in rates if name_domain(r["name"]) == (method, env)]
             lines.append(f"| {method} | {env} | {len(values)} | {mean_std(steps_per_s, 0)} | {mean_std(values, 0)} |")
-    remaining = [(name, *estimate_cpu_seconds(name, per_million)) for name in names if status[name] != "done"]
+    remaining = [(name, *estimate_cpu_seconds(name, per_million, other_grids)) for name in names if status[name] != "done"]
     known = [seconds for _, seconds, _ in remaining if seconds is not None]
     bases = dict.fromkeys([*BASES, "no finished run"], 0)
     for _, _, basis in remaining:
@@ -598,8 +635,13 @@ def progress_markdown(results: list[dict[str, Any]], results_dir: Path | None) -
             + ". Each run's estimate is the CPU seconds per 1M steps of the finished runs of, in this order of "
             "preference: "
             + "; ".join(f"{basis} ({count} runs)" for basis, count in bases.items() if count)
-            + ". Until the larger domains have finished runs this is a low estimate: a step of Ant or Humanoid costs "
-            "more than one of Reacher, and QProp's critic makes its steps dearer than TRPO's or PPO's.",
+            + ". The other grids are "
+            + (", ".join(f"`{os.path.relpath(path, ROOT)}`" for path in THROUGHPUT_RECORDS) if other_results else "none")
+            + " (300k-step runs on this machine, evaluated every 10k steps, twice as often as here, so their "
+            "evaluations weigh a little more in their cost per step; QProp's runs there had other eta modes, whose "
+            "cost is the same). Where neither the grid nor the other grids have run the domain (Ant, Humanoid, "
+            "Reacher for QProp) the estimate is low: a step of Ant or Humanoid costs more than one of Reacher or "
+            "Hopper.",
         ]
     lines += [
         "",
@@ -649,15 +691,20 @@ def report(
     out: Path,
     results_dir: Path | None = None,
     reps: int = analyze.BOOTSTRAP_REPS,
+    throughput_records: list[Path] | None = None,
 ) -> list[Path]:
     """
     Write the Table 1 report, summary.csv, aggregate.json and the figures.
 
     :param records: record folders (or results folders) of the runs, merged by :func:`benchmarks.common.load_results`
     :param results_dir: run.py's results folder of the grid here, to tell running runs from pending ones (optional)
+    :param throughput_records: record folders of other grids, for the cost of the pending runs (see
+        :func:`progress_markdown`); those that do not exist are skipped
     :return: the written files
     """
     results = [r for r in load_results(records) if r["env"] in DOMAINS]
+    existing = [path for path in (throughput_records or []) if path.is_dir()]
+    other_results = [r for r in load_results(existing) if r["env"] in DOMAINS] if existing else []
     out.mkdir(parents=True, exist_ok=True)
     rows = run_rows(results)
     written = [out / "summary.csv", out / "aggregate.json", out / "curves.png"]
@@ -696,7 +743,7 @@ def report(
         "",
         "## Plan and progress",
         "",
-        progress_markdown(results, results_dir),
+        progress_markdown(results, results_dir, other_results),
         "",
         "### Many machines",
         "",
@@ -789,6 +836,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--bootstrap-reps", type=int, default=analyze.BOOTSTRAP_REPS, help="bootstrap resamples")
     parser.add_argument(
+        "--throughput-records",
+        nargs="*",
+        type=Path,
+        default=THROUGHPUT_RECORDS,
+        help="record folders of other grids on this machine, for the cost of the runs not yet finished here",
+    )
+    parser.add_argument(
         "--measure-random", action="store_true", help="measure the random policy's scores into OUT/random_scores.json"
     )
     args = parser.parse_args(argv)
@@ -797,7 +851,7 @@ def main(argv: list[str] | None = None) -> int:
         print(args.out / "random_scores.json")
         return 0
     try:
-        written = report(args.records, args.report, args.out, args.results, args.bootstrap_reps)
+        written = report(args.records, args.report, args.out, args.results, args.bootstrap_reps, args.throughput_records)
     except ValueError as error:
         raise SystemExit(str(error)) from error
     for path in written:

@@ -172,3 +172,22 @@ def test_paper_table_as_printed() -> None:
     for domain, (threshold, columns) in table1.PAPER_TABLE1.items():
         q, t, d = columns["TR-c-Q-Prop"], columns["TRPO"], columns["DDPG"]
         assert rows[domain][1:] == [threshold, *q, *t, *d], domain
+
+
+def test_cost_estimate_bases() -> None:
+    """A pending run's cost: the grid's own runs of its method and domain first, then the other grids' runs of its
+    algorithm (any QProp variant counts as qprop) and domain, then both, by domain and then by algorithm."""
+    grid = {("trpo", "Hopper-v5"): [100.0], ("ppo", "Ant-v5"): [400.0]}
+    other = {("qprop", "Hopper-v5"): [300.0, 500.0], ("ppo", "Hopper-v5"): [200.0]}
+    million = table1.STEPS / 1e6
+    estimate = table1.estimate_cpu_seconds
+    assert estimate("trpo_Hopper-v5_s1", grid, other) == (100.0 * million, "the same method and domain")
+    for name in ("qprop_Hopper-v5_s0", "qprop-paper-code_Hopper-v5_s0"):
+        assert estimate(name, grid, other) == (400.0 * million, "the same algorithm and domain in the other grids")
+    assert estimate("trpo_Ant-v5_s0", grid, other) == (400.0 * million, "the other algorithms on the domain")
+    assert estimate("ppo_Swimmer-v5_s0", grid, other) == (300.0 * million, "the algorithm on the other domains")
+    assert estimate("trpo_Swimmer-v5_s0", {}, {}) == (None, "no finished run")
+    results = [{"name": "qprop-paper-code_Hopper-v5_s0", "algo": "qprop", "env": "Hopper-v5", "cpu_time_s": 50.0,
+                "trained_timesteps": 100_000}]  # fmt: skip
+    assert table1.cpu_per_million(results) == {("qprop-paper-code", "Hopper-v5"): [500.0]}
+    assert table1.cpu_per_million(results, by_algo=True) == {("qprop", "Hopper-v5"): [500.0]}
