@@ -514,6 +514,11 @@ BASES: dict[str, tuple[str, Callable[[tuple[str, str], tuple[str, str]], bool]]]
 THROUGHPUT_RECORDS = [DOCS / "optimal_eta" / "runs", DOCS / "ppo_update" / "runs"]
 
 
+def algo_of(method: str) -> str:
+    """:return: the algorithm of one of the grid's methods (``qprop`` for ``qprop-paper-code``), as run.py names it"""
+    return run.split_method(method, [*run.QPROP_ALGOS, "trpo", "ppo"])[0]
+
+
 def cpu_per_million(results: list[dict[str, Any]], by_algo: bool = False) -> dict[tuple[str, str], list[float]]:
     """
     :param by_algo: key the runs by their algorithm (``qprop`` for any QProp variant), not by their method
@@ -539,10 +544,10 @@ def estimate_cpu_seconds(
     :return: the run's estimated CPU seconds (None without any finished run) and its basis (a key of :data:`BASES`)
     """
     method, env = name_domain(name)
-    algo = "qprop" if method.startswith("qprop") else method
+    algo = algo_of(method)
     both: dict[tuple[str, str], list[float]] = defaultdict(list)
     for (grid_method, grid_env), values in per_million.items():
-        both["qprop" if grid_method.startswith("qprop") else grid_method, grid_env] += values
+        both[algo_of(grid_method), grid_env] += values
     for key, values in (other_grids or {}).items():
         both[key] += values
     sources = {"grid": (per_million, (method, env)), "other": (other_grids or {}, (algo, env)), "both": (both, (algo, env))}
