@@ -9,7 +9,6 @@ from gymnasium.wrappers import TimeLimit
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 from sb3_qprop import QProp
-from sb3_qprop.common.surrogate import Surrogate
 from tests.envs import NaNEnv
 
 
@@ -92,20 +91,13 @@ def test_non_finite_env_output_stops_before_update(where):
     assert all(th.equal(v, params[k]) for k, v in model.policy.state_dict().items())
 
 
-def test_non_finite_gradient_in_a_later_adam_step_undoes_the_policy_update(monkeypatch):
+def test_non_finite_gradient_in_a_later_adam_step_undoes_the_policy_update(nan_at_second_surrogate_call):
     """Where the gradient of the 2nd of 3 Adam steps is not finite, the actor and its optimizer are as before."""
     model = QProp("MlpPolicy", "Pendulum-v1", policy_update="adam", policy_gradient_steps=3, target_kl=1e6, n_steps=64, seed=0)
     model.learn(64)
     actor_before = {name: param.detach().clone() for name, param in model.policy.actor_named_parameters()}
     optimizer_before = copy.deepcopy(model.actor_optimizer.state_dict()["state"])
-    surrogate, calls = Surrogate.__call__, []
-
-    def surrogate_with_nan_at_second_call(self, *args):
-        objective, distribution = surrogate(self, *args)
-        calls.append(objective)
-        return (objective * float("nan") if len(calls) == 2 else objective), distribution
-
-    monkeypatch.setattr(Surrogate, "__call__", surrogate_with_nan_at_second_call)
+    calls = nan_at_second_surrogate_call()
     with pytest.raises(ValueError, match="non-finite policy gradient"):
         model.learn(64, reset_num_timesteps=False)
     assert len(calls) == 2  # one Adam step was taken before the failing one

@@ -1,6 +1,7 @@
 """policy_update="ppo": PPO's clipped update (Schulman et al., 2017) on Q-Prop's learning signal and analytic term."""
 
 import copy
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -135,7 +136,7 @@ def test_ppo_update_learns_and_logs(tmp_path, eta_mode):
     model.learn(4 * N_STEPS)
     progress = pd.read_csv(tmp_path / "progress.csv")
     for key in ("train/clip_fraction", "train/approx_kl", "train/clip_range", "train/policy_gradient_loss",
-                "train/entropy_loss", "train/value_loss", "train/kl_divergence", "train/nu"):  # fmt: skip
+                "train/entropy_loss", "train/value_loss", "train/loss", "train/kl_divergence", "train/nu"):  # fmt: skip
         assert progress[key].notna().any(), key
     assert (progress["train/clip_range"].dropna() == 0.2).all()
     assert (progress["train/nu"].dropna() == 0.5).iloc[1:].all()  # nu from the second iteration, once replay states exist
@@ -201,8 +202,55 @@ def test_separate_value_fit():
         (dict(ppo_value_fit="joint"), "ppo_value_fit"),
         (dict(target_kl=None, policy_update="trpo"), "target_kl=None"),
         (dict(nu="auto", nu_metric="fisher"), "nu_metric='fisher'"),
+        (dict(batch_size=2.5), "batch_size must be an integer"),
+        (dict(batch_size=True), "batch_size must be an integer"),
+        (dict(batch_size="64"), "batch_size must be an integer"),
+        (dict(n_steps=64.0), "n_steps must be an integer"),
+        (dict(batch_size=1), "batch_size must be at least 2"),
+        # 128 samples in minibatches of 4: 32 shares of the replay states, more than 16 states
+        (dict(batch_size=4, nu=0.5, off_policy_batch_size=16), "off_policy_batch_size must be at least 32"),
     ],
 )
 def test_bad_ppo_parameters(kwargs, message):
     with pytest.raises(ValueError, match=message):
         _qprop_ppo(**kwargs)
+
+
+def test_truncated_minibatch_warns_as_sb3_ppo():
+    with pytest.warns(UserWarning, match="truncated mini-batch of size 8") as record:
+        _qprop_ppo(batch_size=40)  # 128 = 3 * 40 + 8
+    assert record[0].filename == __file__  # it points at the user's call
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _qprop_ppo(batch_size=32)
+        _qprop_ppo(batch_size=40, policy_update="trpo")  # the value fit's last minibatch: TRPO's YAMLs have those
+
+
+def test_non_finite_gradient_in_a_later_minibatch_undoes_the_ppo_step(nan_at_second_surrogate_call):
+    """Where the gradient of the 2nd of 4 minibatches is not finite, actor, V_phi and both optimizers are as before."""
+    model = _qprop_ppo(n_epochs=1, target_kl=None)
+    model.learn(N_STEPS)
+    state_before = copy.deepcopy(_actor_and_value(model.policy.state_dict()))
+    optimizers = (model.actor_optimizer, model.policy.optimizer)
+    optimizer_states_before = [copy.deepcopy(optimizer.state_dict()["state"]) for optimizer in optimizers]
+    calls = nan_at_second_surrogate_call()
+    with pytest.raises(ValueError, match="non-finite PPO gradient"):
+        model.learn(N_STEPS, reset_num_timesteps=False)
+    assert len(calls) == 2  # one minibatch step was taken before the failing one
+    for name, value in _actor_and_value(model.policy.state_dict()).items():
+        assert th.equal(value, state_before[name]), name
+    for optimizer, before in zip(optimizers, optimizer_states_before, strict=True):
+        state = optimizer.state_dict()["state"]
+        assert state.keys() == before.keys()
+        assert all(th.equal(state[k][key], before[k][key]) for k in state for key in state[k])
+
+
+def test_float_clip_range_set_on_the_model(tmp_path):
+    """A float clip_range set after construction (the constructor's becomes a schedule) is used as it is."""
+    model = _qprop_ppo(eta_mode="none")
+    model.clip_range = 0.1
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(2 * N_STEPS)
+    clip = pd.read_csv(tmp_path / "progress.csv")["train/clip_range"].dropna()  # the first iteration's, dumped
+    assert len(clip) == 1 and clip.iloc[0] == 0.1
+    assert model.logger.name_to_value["train/clip_range"] == 0.1  # the second's, not dumped yet

@@ -207,6 +207,10 @@ class PPOStep(PolicyStep):
     clipping bounds the likelihood-ratio term only: the analytic (and off-policy) term keeps pulling mu_theta along
     grad_a Q_w in every epoch, unclipped, and only ``target_kl``'s early stop (1.5 ``target_kl`` of approximate KL, as
     SB3's) or the number of epochs bounds how far it moves the policy.
+    A non-finite gradient at any minibatch undoes the steps before it (actor, V_phi and optimizer states) before it
+    raises. Logged as SB3's PPO logs them (each minibatch's losses, the early-stopped one's included; ``train/loss``
+    the last minibatch's), except that ``train/policy_gradient_loss`` is minus the whole objective, the analytic term
+    included.
 
     :param actor_optimizer: the actor's optimizer (PPO's one Adam over actor and V_phi, as two: Adam is per parameter)
     :param value_optimizer: V_phi's optimizer
@@ -258,6 +262,10 @@ class PPOStep(PolicyStep):
         replay = surrogate.replay_observations
         replay_groups = replay.tensor_split(n_minibatches) if replay is not None else None
         losses: dict[str, list[float]] = {"pg": [], "value": [], "entropy": [], "clip": [], "kl": []}
+        loss = th.zeros(())
+        # what a non-finite gradient restores before it raises: the minibatch steps before it are undone
+        params_before = th.nn.utils.parameters_to_vector(params).detach().clone()
+        optimizer_states_before = [copy.deepcopy(optimizer.state_dict()) for optimizer in self.optimizers]
         continue_training = True
         for epoch in range(self.n_epochs):
             losses["kl"] = []
@@ -277,9 +285,14 @@ class PPOStep(PolicyStep):
                 log_ratio = distribution.log_prob(minibatch.actions) - minibatch.old_log_prob
                 entropy_loss = -distribution.entropy().mean()  # type: ignore[union-attr]
                 loss = -objective + self.ent_coef * entropy_loss
+                # the minibatch's losses are logged before the early stop, as SB3's PPO logs them
+                losses["pg"].append(-objective.item())
+                losses["entropy"].append(entropy_loss.item())
+                losses["clip"].append(th.mean((th.abs(th.exp(log_ratio.detach()) - 1) > clip_range).float()).item())
                 if self.fits_value_function:
                     value_loss = F.mse_loss(minibatch.returns, policy.predict_values(minibatch.observations).flatten())
                     loss = loss + self.vf_coef * value_loss
+                    losses["value"].append(value_loss.item())
                 with th.no_grad():
                     # http://joschu.net/blog/kl-approx.html, as SB3's PPO
                     approx_kl = ((th.exp(log_ratio) - 1) - log_ratio).mean().item()
@@ -290,18 +303,18 @@ class PPOStep(PolicyStep):
                         print(f"Early stopping at step {epoch} due to reaching max kl: {approx_kl:.2f}")
                     break
                 gradients = th.autograd.grad(loss, params)
-                check_finite(flat(list(gradients)).cpu().numpy(), "PPO gradient", problem.num_timesteps)
+                flat_gradients = flat(list(gradients))
+                if not bool(th.isfinite(flat_gradients).all()):
+                    copy_flat_into(params, params_before)
+                    for optimizer, state in zip(self.optimizers, optimizer_states_before, strict=True):
+                        optimizer.load_state_dict(state)
+                check_finite(flat_gradients.cpu().numpy(), "PPO gradient", problem.num_timesteps)
                 for param, gradient in zip(params, gradients, strict=True):
                     param.grad = gradient
                 th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
                 for optimizer in self.optimizers:
                     optimizer.step()
                     optimizer.zero_grad(set_to_none=True)
-                losses["pg"].append(-objective.item())
-                if self.fits_value_function:
-                    losses["value"].append(value_loss.item())
-                losses["entropy"].append(entropy_loss.item())
-                losses["clip"].append(th.mean((th.abs(th.exp(log_ratio.detach()) - 1) > clip_range).float()).item())
             if not continue_training:
                 break
         logger.record("train/policy_gradient_loss", float(np.mean(losses["pg"])) if losses["pg"] else 0.0)
@@ -311,6 +324,7 @@ class PPOStep(PolicyStep):
         logger.record("train/clip_fraction", float(np.mean(losses["clip"])) if losses["clip"] else 0.0)
         logger.record("train/approx_kl", float(np.mean(losses["kl"])))
         logger.record("train/clip_range", clip_range)
+        logger.record("train/loss", loss.item())
         with th.no_grad():
             new_distribution = policy.get_distribution(batch.observations)
             return kl_divergence(new_distribution, problem.old_distribution).mean().item()

@@ -1,12 +1,13 @@
 """The checks of QProp's hyperparameters, which run before anything is built (a bad one raises a ValueError)."""
 
 import multiprocessing
+import warnings
 from typing import TYPE_CHECKING
 
 from sb3_qprop.common.async_critic import START_METHODS
 from sb3_qprop.common.control_variate import ETA_MODES, OPTIMAL_ETA_FOLDS
 from sb3_qprop.common.nu import AUTO_NU_SEGMENTS, NU_METRICS
-from sb3_qprop.common.utils import is_count, is_number, is_weight
+from sb3_qprop.common.utils import is_count, is_number, is_weight, user_stacklevel
 
 if TYPE_CHECKING:
     from sb3_qprop.qprop.qprop import QProp
@@ -44,22 +45,33 @@ def check_hyperparameters(model: "QProp") -> None:
             raise ValueError(f"{name} must be a non-negative float, got {getattr(model, name)!r}")
     if not (is_number(model.max_grad_norm) and model.max_grad_norm > 0):
         raise ValueError(f"max_grad_norm must be a positive float, got {model.max_grad_norm!r}")
-    positive = [
+    counts = (
         "n_steps",
         "batch_size",
-        *(["target_kl"] if model.target_kl is not None else []),
         "cg_max_steps",
         "line_search_max_iter",
-        "policy_learning_rate",
         "policy_gradient_steps",
-        "qf_learning_rate",
         "qf_batch_size",
         "buffer_size",
+    )
+    for name in counts:
+        if not is_count(getattr(model, name)):
+            raise ValueError(f"{name} must be an integer >= 1, got {getattr(model, name)!r}")
+    if model.policy_update == "ppo" and model.normalize_advantage and model.batch_size < 2:
+        # as SB3's PPO: a minibatch of one sample has no standard deviation to standardise its advantage with
+        raise ValueError(
+            f"policy_update='ppo' with normalize_advantage standardises the signal per minibatch: batch_size must be "
+            f"at least 2, got {model.batch_size}"
+        )
+    positive = [
+        *(["target_kl"] if model.target_kl is not None else []),
+        "policy_learning_rate",
+        "qf_learning_rate",
         "nu_horizon",
     ]
     for name in positive:
-        if not getattr(model, name) > 0:
-            raise ValueError(f"{name} must be positive, got {getattr(model, name)}")
+        if not (is_number(getattr(model, name)) and getattr(model, name) > 0):
+            raise ValueError(f"{name} must be positive, got {getattr(model, name)!r}")
     for name in (
         "n_value_updates",
         "cg_damping",
@@ -119,7 +131,10 @@ def check_hyperparameters(model: "QProp") -> None:
 
 
 def check_batch_size(model: "QProp", n_envs: int) -> None:
-    """Raise a ValueError where the batch (``n_steps * n_envs`` samples) is too small for the options that split it."""
+    """
+    Raise a ValueError where the batch (``n_steps * n_envs`` samples) is too small for the options that split it;
+    with ``policy_update="ppo"``, warn (as SB3's PPO) where ``batch_size`` does not divide it.
+    """
     n_samples = model.n_steps * n_envs
     if model.normalize_advantage and n_samples < 2:
         raise ValueError(
@@ -135,4 +150,22 @@ def check_batch_size(model: "QProp", n_envs: int) -> None:
         raise ValueError(
             f"eta_mode='optimal' cross-fits over {OPTIMAL_ETA_FOLDS} folds of the batch: n_steps * n_envs must be at "
             f"least {OPTIMAL_ETA_FOLDS}, got n_steps={model.n_steps} and n_envs={n_envs}"
+        )
+    if model.policy_update != "ppo":
+        return
+    n_minibatches = -(-n_samples // model.batch_size)
+    if model.nu != 0 and model.off_policy_batch_size < n_minibatches:
+        # an empty share of replay states would make the minibatch's off-policy mean NaN
+        raise ValueError(
+            f"policy_update='ppo' with nu != 0 gives each of the {n_minibatches} minibatches of the batch a share of "
+            f"the replay states: off_policy_batch_size must be at least {n_minibatches}, got "
+            f"{model.off_policy_batch_size}"
+        )
+    if n_samples % model.batch_size > 0:
+        warnings.warn(
+            f"You have specified a mini-batch size of {model.batch_size}, but because the batch is of size "
+            f"n_steps * n_envs = {n_samples}, after every {n_samples // model.batch_size} untruncated mini-batches "
+            f"there will be a truncated mini-batch of size {n_samples % model.batch_size} (as SB3's PPO warns). We "
+            f"recommend a batch_size that is a factor of n_steps * n_envs (n_steps={model.n_steps}, n_envs={n_envs}).",
+            stacklevel=user_stacklevel(),
         )

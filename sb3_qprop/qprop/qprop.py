@@ -90,7 +90,8 @@ class QProp(OnPolicyAlgorithm):
         (``policy_gradient_steps`` Adam steps) or ``"ppo"`` (PPO's clipped surrogate on A_hat - eta A_bar plus the
         analytic term, ``n_epochs`` of minibatches, in one loss with V_phi's, at ``learning_rate``)
     :param target_kl: KL bound of the trust region (paper: 0.01); for ``"adam"`` the steps stop beyond it, for
-        ``"ppo"`` the epochs stop beyond 1.5 ``target_kl`` of approximate KL (``None``: no early stop, ``"ppo"`` only)
+        ``"ppo"`` the epochs stop beyond 1.5 ``target_kl`` of approximate KL (``None``: no early stop, ``"ppo"`` only;
+        SB3's PPO defaults to ``None``, QProp keeps 0.01 for every update: pass ``target_kl=None`` for PPO's default)
     :param cg_max_steps: Conjugate gradient iterations
     :param cg_damping: Damping added to the Fisher-vector product
     :param line_search_shrinking_factor: Step reduction per line-search iteration
@@ -714,7 +715,8 @@ class QProp(OnPolicyAlgorithm):
             self.policy.optimizer,
             self.n_epochs,
             self.batch_size,
-            self.clip_range(self._current_progress_remaining),  # type: ignore[operator]
+            # a schedule (FloatSchedule since _setup_model), or a float set on the model since
+            self.clip_range(self._current_progress_remaining) if callable(self.clip_range) else float(self.clip_range),
             self.ent_coef,
             self.vf_coef,
             self.max_grad_norm,
@@ -744,7 +746,8 @@ class QProp(OnPolicyAlgorithm):
         The critic and policy steps see the policy in eval mode, the mode it acted in (``collect_rollouts``): with
         dropout or batch norm in the actor, mu(s') of the TD target, A_bar and the surrogate are then deterministic
         functions of the parameters, the ratio is 1 at theta_old and the KL bound holds for the policy that acts.
-        The value fit runs in train mode; it also updates the running statistics of a shared features extractor.
+        The separate value fit runs in train mode; it also updates the running statistics of a shared features
+        extractor. PPO's combined loss (``ppo_value_fit="combined"``) fits V_phi inside the policy step, in eval mode.
 
         With ``async_critic`` (inside ``learn()``), step 1 adopts the critic round that ran in the critic process while
         this batch was collected, then adds the batch to the replay buffer; the next round starts right after the
