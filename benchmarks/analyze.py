@@ -165,8 +165,9 @@ def rerunnable(command: str, root: str | None = None) -> str:
         that ran it, e.g. ``/venv/bin/python -m sb3_qprop.zoo train ... -f /repo/benchmarks/results/runs/NAME``
     :param root: the repository root it ran in (default: :func:`guess_root`)
     :return: the command as a reader runs it from the repository root: the interpreter as ``python``, the paths
-        under ``root``, or under this checkout's root, (also as ``--option=PATH``) relative to it, everything else
-        unchanged
+        under ``root``, or under this checkout's root, (also as ``--option=PATH``) relative to it, a script of the
+        benchmarks (``python benchmarks/run.py``, as they ran before they became a package) as its module (``python -m
+        benchmarks.run``), everything else unchanged
     """
     words = shlex.split(command)
     if not words:
@@ -185,6 +186,9 @@ def rerunnable(command: str, root: str | None = None) -> str:
     for i, word in enumerate(words[1:], start=1):
         option, sep, value = word.partition("=")
         words[i] = f"{option}={relative(value)}" if word.startswith("-") and sep else relative(word)
+    script = re.fullmatch(r"benchmarks/(\w+)\.py", words[1]) if len(words) > 1 and words[0] == "python" else None
+    if script:  # run as a script before the benchmarks became a package: now a module
+        words[1:2] = ["-m", f"benchmarks.{script.group(1)}"]
     return shlex.join(words)
 
 

@@ -48,7 +48,7 @@ from matplotlib.figure import Figure
 
 from benchmarks import analyze, run
 from benchmarks.analyze import mean_std, method_sort_key, rerunnable, seed_stats, threshold_for
-from benchmarks.common import DOCS, RESULTS, ROOT, load_results, method_of, read_json
+from benchmarks.common import DOCS, RESULTS, ROOT, eval_curve, load_results, method_of, reaches_budget, read_json
 from benchmarks.machine import versions
 
 #: The domains in the paper's order (its Table 1's rows), as Gymnasium v5 ids.
@@ -58,18 +58,26 @@ LAUNCH_ENVS = ["Reacher-v5", "Swimmer-v5", "Hopper-v5", "HalfCheetah-v5", "Walke
 SEEDS = [0, 1, 2]
 STEPS = 1_000_000
 EVAL_FREQ = 20_000
+EVAL_EPISODES = 5
 #: The lines of the report, in its order.
 METHODS = ["qprop", "trpo", "ppo", "qprop-paper-code"]
-#: The grid, in launch order: (algorithms, envs) of each run.py command; each command runs seed-major.
-PLAN = [(["trpo", "ppo"], LAUNCH_ENVS), (["qprop"], LAUNCH_ENVS), (["qprop-paper-code"], ["HalfCheetah-v5", "Humanoid-v5"])]
+#: The grid, in launch order: (algorithms, envs) of each run.py command; each command runs seed-major, so that each
+#: seed of a domain has its QProp, TRPO and PPO runs side by side, and the aggregate fills in domain by domain.
+PLAN = [(["qprop", "trpo", "ppo"], LAUNCH_ENVS), (["qprop-paper-code"], ["HalfCheetah-v5", "Humanoid-v5"])]
+#: The domains of the qprop-paper-code line (the two of the paper's Figure 3).
+PAPER_CODE_ENVS = PLAN[1][1]
+#: The methods of the aggregate: qprop-paper-code, on two domains only, is outside it by design.
+AGGREGATE_METHODS = ["qprop", "trpo", "ppo"]
 #: The run.py variant of the qprop-paper-code line (runs named qprop-paper-code_<env>_s<seed>): the original code's
 #: weighting of the analytic term and its order of critic training (both biased), with the paper's conservative eta,
 #: whatever eta qprop.yml holds
 PAPER_CODE_VARIANT = "\"paper-code=analytic_scaling:'original' critic_order:'original' eta_mode:'conservative'\""
+#: run.py's option of the grid's record folder.
+RECORD_OPTION = "--record docs/benchmarks/table1/runs"
 #: The run.py options shared by the grid's commands.
 GRID_OPTIONS = (
     f"--seeds {' '.join(map(str, SEEDS))} --steps {STEPS} --eval-freq {EVAL_FREQ} --results benchmarks/results/table1 "
-    "--record docs/benchmarks/table1/runs"
+    f"{RECORD_OPTION}"
 )
 
 #: Gu et al. (2017), Table 1, as printed (bold, the best of a row, left out): per domain the threshold and, per
@@ -132,15 +140,80 @@ SUMMARY_FIELDS = [
 COLORS = {"qprop": "C0", "trpo": "C1", "ppo": "C2", "qprop-paper-code": "C3"}
 
 
-def grid_names() -> list[str]:
-    """:return: the names of the grid's 69 runs, in launch order (run.py's :func:`build_grid` for each command of PLAN)"""
-    names = []
+def grid_specs() -> list[run.RunSpec]:
+    """:return: the grid's 69 runs, in launch order (run.py's :func:`build_grid` for each command of PLAN)"""
+    specs = []
     for algos, envs in PLAN:
+        paper_code = algos == ["qprop-paper-code"]  # QProp's variant "paper-code"
         args = Namespace(
-            algos=algos, envs=envs, seeds=SEEDS, hyperparams=[], ablation=False, variants=[], variant_algos=[], shard=None
+            algos=["qprop"] if paper_code else algos,
+            envs=envs,
+            seeds=SEEDS,
+            hyperparams=[],
+            ablation=False,
+            variants=[PAPER_CODE_VARIANT.strip('"')] if paper_code else [],
+            variant_algos=["qprop"] if paper_code else [],
+            shard=None,
         )
-        names += [spec.name for spec in run.build_grid(args)]
-    return names
+        specs += run.build_grid(args)
+    return specs
+
+
+def grid_names() -> list[str]:
+    """:return: the names of the grid's 69 runs, in launch order"""
+    return [spec.name for spec in grid_specs()]
+
+
+def pinned_versions(path: Path = CONSTRAINTS) -> dict[str, str]:
+    """:return: the constraints file's pins, by normalised package name (``mujoco`` -> ``4.1.0``)"""
+    pins = {}
+    for line in path.read_text().splitlines():
+        name, sep, version = line.partition("==")
+        if sep and not line.startswith("#"):
+            pins[normalised_package(name)] = version.strip()
+    return pins
+
+
+def normalised_package(name: str) -> str:
+    """:return: a package name as pip compares them (``sb3_contrib`` and ``SB3-Contrib`` -> ``sb3-contrib``)"""
+    return re.sub(r"[-_.]+", "-", name.strip().lower())
+
+
+def grid_problem(result: dict[str, Any], specs: dict[str, run.RunSpec], pins: dict[str, str]) -> str | None:
+    """
+    :param specs: the grid's runs by name (:func:`grid_specs`)
+    :param pins: the constraints file's pins (:func:`pinned_versions`)
+    :return: why the recorded run is not one of the grid's as the grid runs it (None if it is): not a run of the grid,
+        other settings (budget, evaluations, hyperparameters), another mujoco than the pinned one (per-seed results
+        change with it), or evaluations that stop before the budget
+    """
+    spec = specs.get(result["name"])
+    if spec is None:
+        return "not a run of the grid"
+    grid = {"steps": STEPS, "eval_freq": EVAL_FREQ, "eval_episodes": EVAL_EPISODES, "hyperparams_override": spec.hyperparams}
+    problems = [f"{key} {result.get(key)!r} (the grid's {value!r})" for key, value in grid.items() if result.get(key) != value]
+    mujoco, pinned = result.get("versions", {}).get("mujoco"), pins.get("mujoco")
+    if pinned is not None and mujoco is not None and mujoco.split("+")[0] != pinned:
+        problems.append(f"mujoco {mujoco} (the grid pins {pinned})")
+    timesteps, _ = eval_curve(result)
+    if not problems and not reaches_budget(timesteps, result["steps"], result["eval_freq"]):
+        last = f"{int(timesteps[-1]):,} steps" if len(timesteps) else "none"
+        problems.append(f"its evaluations stop before the budget (the last within it: {last})")
+    return "; ".join(problems) or None
+
+
+def split_grid_runs(results: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
+    """:return: the recorded runs that are the grid's (:func:`grid_problem`), and the others with the reason"""
+    specs = {spec.name: spec for spec in grid_specs()}
+    pins = pinned_versions()
+    kept, left_out = [], []
+    for result in results:
+        problem = grid_problem(result, specs, pins)
+        if problem is None:
+            kept.append(result)
+        else:
+            left_out.append((result["name"], problem))
+    return kept, left_out
 
 
 def name_domain(name: str) -> tuple[str, str]:
@@ -225,7 +298,7 @@ def table1_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -
     """:return: Table 1's layout per domain, our lines (mean ± std over seeds) and the paper's beside them"""
     groups = groups_of(rows)
     lines = [
-        "| Domain | Threshold | Line | Seeds | Max average return | To threshold |",
+        "| Domain | Threshold | Line | Runs (seeds) | Max average return | To threshold |",
         "|---|---:|---|---:|---:|---|",
     ]
     for env in DOMAINS:
@@ -236,8 +309,9 @@ def table1_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -
             if runs:
                 max_return = mean_std([row["max_return"] for row in runs])
                 cell = threshold_cell(runs)
-                lines.append(f"| {env} | {threshold} | ours: {method} | {len(runs)} | {max_return} | {cell} |")
-            elif method != "qprop-paper-code" or env in PLAN[2][1]:
+                seeds = f"{len(runs)} ({', '.join(str(row['seed']) for row in runs)})"
+                lines.append(f"| {env} | {threshold} | ours: {method} | {seeds} | {max_return} | {cell} |")
+            elif method != "qprop-paper-code" or env in PAPER_CODE_ENVS:
                 lines.append(f"| {env} | {threshold} | ours: {method} | 0 | pending | pending |")
         for column, (max_return, episodes) in paper.items():
             episodes_text = episodes if episodes == "N/A" else f"{episodes} episodes"
@@ -297,7 +371,7 @@ def cost_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -> 
         "",
         f"Mean ± std over the seeds; {mujoco_of(results)}; machine: {described}. Each run is one single-threaded process "
         "(CPU seconds: user + system of the run's process tree, from `os.wait4`). Wall-clock is what a user waits; it "
-        "is noisy here, because the runs share a 2-core machine with other work (two runs of this grid at a time, "
+        "is noisy here, because the runs share their machine with other work (two runs of this grid at a time, "
         "beside other benchmark grids), so CPU seconds is the steadier figure of what a run costs.",
     ]
     return "\n".join(lines)
@@ -470,15 +544,11 @@ def constraints_markdown(results: list[dict[str, Any]], path: Path = CONSTRAINTS
     """:return: the constraints file, its install command, and whether the runs' versions match its pins"""
     text = path.read_text()
     header = [line.lstrip("# ").rstrip() for line in text.splitlines() if line.startswith("#")]
-    pins = {}
-    for line in text.splitlines():
-        name, sep, version = line.partition("==")
-        if sep and not line.startswith("#"):
-            pins[re.sub(r"[-_.]+", "-", name.strip().lower())] = version.strip()
+    pins = pinned_versions(path)
     mismatches = set()
     for result in results:
         for package, version in result.get("versions", {}).items():
-            pinned = pins.get(re.sub(r"[-_.]+", "-", package.lower()))
+            pinned = pins.get(normalised_package(package))
             if pinned is not None and version.split("+")[0] != pinned:
                 mismatches.add(f"{result['name']}: {package} {version} (pinned {pinned})")
     lines = [
@@ -559,12 +629,29 @@ def estimate_cpu_seconds(
     return None, "no finished run"
 
 
+def plan_commands() -> list[str]:
+    """:return: the run.py command of each entry of PLAN, from the repository root"""
+    commands = []
+    for algos, envs in PLAN:
+        if algos == ["qprop-paper-code"]:  # QProp's variant "paper-code": the original code's scaling and order
+            variant = f"--variants {PAPER_CODE_VARIANT}"
+            commands.append(f"python -m benchmarks.run --algos qprop --envs {' '.join(envs)} {variant} {GRID_OPTIONS}")
+        else:
+            commands.append(f"python -m benchmarks.run --algos {' '.join(algos)} --envs {' '.join(envs)} {GRID_OPTIONS}")
+    return commands
+
+
 def progress_markdown(
-    results: list[dict[str, Any]], results_dir: Path | None, other_results: list[dict[str, Any]] | None = None
+    results: list[dict[str, Any]],
+    results_dir: Path | None,
+    other_results: list[dict[str, Any]] | None = None,
+    left_out: list[tuple[str, str]] | None = None,
 ) -> str:
     """
+    :param results: the grid's finished runs (:func:`split_grid_runs`)
     :param other_results: finished runs of other grids on this machine, for the cost of the pending runs whose
         algorithm and domain the grid has not run yet
+    :param left_out: the recorded runs left out of the report, with the reason (:func:`split_grid_runs`)
     :return: the grid in launch order (done, running, pending), its throughput and the core-hours left
     """
     done = {r["name"]: r for r in results}
@@ -581,22 +668,16 @@ def progress_markdown(
 
     lines = [
         f"The grid: {len(DOMAINS)} domains x 3 methods (qprop, trpo, ppo) x {len(SEEDS)} seeds, and qprop-paper-code on "
-        f"{' and '.join(PLAN[2][1])} x {len(SEEDS)} seeds: {len(names)} runs of {STEPS:,} env steps, an evaluation "
-        f"(5 deterministic episodes) every {EVAL_FREQ:,} steps. Launch order (run.py runs each command seed-major, "
-        "two runs at a time; from the repository root):",
+        f"{' and '.join(PAPER_CODE_ENVS)} x {len(SEEDS)} seeds: {len(names)} runs of {STEPS:,} env steps, an evaluation "
+        f"({EVAL_EPISODES} deterministic episodes) every {EVAL_FREQ:,} steps. Launch order (run.py runs each command "
+        "seed-major, so each seed of a domain has its three methods side by side; two runs at a time; from the "
+        "repository root):",
         "",
         "```bash",
     ]
-    for algos, envs in PLAN:
-        if algos == ["qprop-paper-code"]:  # QProp's variant "paper-code": the original code's scaling and order
-            variant = f"--variants {PAPER_CODE_VARIANT}"
-            lines.append(f"python -m benchmarks.run --algos qprop --envs {' '.join(envs)} {variant} {GRID_OPTIONS}")
-        else:
-            lines.append(f"python -m benchmarks.run --algos {' '.join(algos)} --envs {' '.join(envs)} {GRID_OPTIONS}")
-    lines += ["```", ""]
+    lines += [*plan_commands(), "```", ""]
     status = {name: "done" if name in done else "running" if name in running else "pending" for name in names}
     counts = {kind: sum(s == kind for s in status.values()) for kind in ("done", "running", "pending")}
-    extra = sorted(set(done) - set(names))
     lines.append(
         f"Progress: **{counts['done']} of {len(names)} done**, {counts['running']} running"
         + (
@@ -607,8 +688,10 @@ def progress_markdown(
         )
         + f", {counts['pending']} pending."
         + (
-            f" Recorded runs outside the grid (left out of nothing, listed for completeness): {', '.join(extra)}."
-            if extra
+            " Recorded runs left out of every table and figure, as not the grid's runs as it runs them: "
+            + "; ".join(f"{name} ({why})" for name, why in sorted(left_out))
+            + "."
+            if left_out
             else ""
         )
     )
@@ -644,9 +727,9 @@ def progress_markdown(
             + (", ".join(f"`{os.path.relpath(path, ROOT)}`" for path in THROUGHPUT_RECORDS) if other_results else "none")
             + " (300k-step runs on this machine, evaluated every 10k steps, twice as often as here, so their "
             "evaluations weigh a little more in their cost per step; QProp's runs there had other eta modes, whose "
-            "cost is the same). Where neither the grid nor the other grids have run the domain (Ant, Humanoid, "
-            "Reacher for QProp) the estimate is low: a step of Ant or Humanoid costs more than one of Reacher or "
-            "Hopper.",
+            "cost is the same). Where neither the grid nor the other grids have run the algorithm on the domain, the "
+            "estimate comes from other domains, and it is low for Ant and Humanoid: a step of theirs costs more than "
+            "one of Reacher or Hopper.",
         ]
     lines += [
         "",
@@ -668,12 +751,12 @@ def sharding_markdown() -> str:
     """:return: how to spread the grid over machines and merge their records"""
     return "\n".join(
         [
-            "On N machines, give each its share with `--shard K/N` (run K of N takes the grid's runs i, in launch "
-            "order from 0, with i % N == K - 1) and its own results and record folders, e.g. on the second of four:",
+            "On N machines, give each its share with `--shard K/N` (machine K of N takes the runs i of each command, "
+            "in its launch order from 0, with i % N == K - 1) and its own record folder, e.g. on the second of four, "
+            "each command of the plan with the shard:",
             "",
             "```bash",
-            f"python -m benchmarks.run --algos trpo ppo --envs {' '.join(LAUNCH_ENVS)} --seeds 0 1 2 --steps {STEPS} "
-            f"--eval-freq {EVAL_FREQ} --shard 2/4 --results benchmarks/results/table1 --record docs/benchmarks/table1/runs_2",
+            *(command.replace(RECORD_OPTION, f"--shard 2/4 {RECORD_OPTION}_2") for command in plan_commands()),
             "```",
             "",
             "then bring the record folders together and analyse them at once; a run found in several folders counts "
@@ -707,7 +790,7 @@ def report(
         :func:`progress_markdown`); those that do not exist are skipped
     :return: the written files
     """
-    results = [r for r in load_results(records) if r["env"] in DOMAINS]
+    results, left_out = split_grid_runs([r for r in load_results(records) if r["env"] in DOMAINS])
     existing = [path for path in (throughput_records or []) if path.is_dir()]
     other_results = [r for r in load_results(existing) if r["env"] in DOMAINS] if existing else []
     out.mkdir(parents=True, exist_ok=True)
@@ -716,7 +799,18 @@ def report(
     write_summary(rows, out / "summary.csv")
     plot_curves(results, out / "curves.png")
     references = random_references(out / "random_scores.json")
-    summary = analyze.aggregate(results, references, reps) if results else {"skipped": "no finished run", "left_out": []}
+    present = {(row["env"], row["algo"]) for row in rows}
+    # the aggregate: qprop, trpo and ppo on the domains where all three have finished runs
+    shared = [env for env in DOMAINS if all((env, method) in present for method in AGGREGATE_METHODS)]
+    waiting = {
+        env: [method for method in AGGREGATE_METHODS if (env, method) not in present] for env in DOMAINS if env not in shared
+    }
+    aggregated = [r for r in results if r["env"] in shared and method_of(r) in AGGREGATE_METHODS]
+    summary = (
+        analyze.aggregate(aggregated, references, reps)
+        if aggregated
+        else {"skipped": f"no domain has finished runs of all of {', '.join(AGGREGATE_METHODS)} yet", "left_out": []}
+    )
     for env, info in summary.get("normalisation", {}).items():
         if env in references:
             info["source"] = "random policy (random_scores.json) / the paper's threshold"
@@ -724,13 +818,6 @@ def report(
     if performance_profiles(summary, out / "performance_profiles.png", reps):
         written.append(out / "performance_profiles.png")
     link = os.path.relpath(out, report_path.parent)  # the report's links to the files in ``out``
-    present = {(row["env"], row["algo"]) for row in rows}
-    missing = [
-        f"{m} on {e}"
-        for m in METHODS
-        for e in DOMAINS
-        if (e, m) not in present and (m != "qprop-paper-code" or e in PLAN[2][1])
-    ]
     runner_commands = analyze.unique([rerunnable(r["runner_command"], analyze.result_root(r)) for r in results])
     table_rows = [row for row in analyze.summarize(results) if row["env"] in DOMAINS]
     table_rows.sort(key=lambda row: (DOMAINS.index(row["env"]), method_sort_key(row["method"])))
@@ -748,7 +835,7 @@ def report(
         "",
         "## Plan and progress",
         "",
-        progress_markdown(results, results_dir, other_results),
+        progress_markdown(results, results_dir, other_results, left_out),
         "",
         "### Many machines",
         "",
@@ -795,17 +882,17 @@ def report(
         "into random_scores.json), 1 is the paper's threshold of the domain, for every domain alike: fixed ends, so "
         "the scores do not move as the grid fills in, and a score above 1 is a run past the threshold. The "
         "probability of improvement does not depend on the normalisation, the IQM and the profiles do. "
+        f"The aggregate covers qprop, trpo and ppo on the domains where all three have finished runs ({mujoco_of(results)}): "
+        + (", ".join(shared) if shared else "none yet")
+        + f" ({len(shared)} of {len(DOMAINS)}"
         + (
-            ""
-            if summary.get("probability_of_improvement")
-            else "The probability that QProp improves on TRPO and on PPO waits for QProp's runs (none is in the "
-            "aggregate yet). "
+            "; waiting: " + "; ".join(f"{env} for {', '.join(methods)}" for env, methods in waiting.items()) + ")."
+            if waiting
+            else ")."
         )
-        + (
-            "Cells of the grid not in the aggregate yet (no finished run): " + ", ".join(missing) + "."
-            if missing
-            else "Every cell of the grid has finished runs."
-        ),
+        + " qprop-paper-code, run on "
+        + " and ".join(PAPER_CODE_ENVS)
+        + " only, is outside it by design: the tables above compare it per domain.",
         "",
     ]
     if (out / "performance_profiles.png").is_file() and "skipped" not in summary:

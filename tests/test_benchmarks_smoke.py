@@ -168,8 +168,8 @@ def test_resume(results: Path) -> None:
 def test_rerunnable_commands() -> None:
     """
     Recorded commands become commands to rerun from the repository root: ``python``, relative paths. Runner commands
-    of both forms: ``python -m benchmarks.run`` and, in the runs recorded before the benchmarks were a package,
-    ``python benchmarks/run.py``.
+    of both forms become ``python -m benchmarks.run``: the runs recorded before the benchmarks were a package ran
+    ``python benchmarks/run.py``, which no longer runs.
     """
     zoo = (
         "/work/bench-venv/bin/python -m sb3_qprop.zoo train --algo qprop --env Hopper-v5 -n 300000 "
@@ -183,17 +183,17 @@ def test_rerunnable_commands() -> None:
     assert analyze.rerunnable(zoo) == expected
     assert analyze.rerunnable(zoo, "/work/bench") == expected
     assert analyze.rerunnable("/usr/bin/python3.11 /repo/benchmarks/run.py --results=/repo/out", "/repo") == (
-        "python benchmarks/run.py --results=out"
+        "python -m benchmarks.run --results=out"
     )
     assert analyze.rerunnable("/usr/bin/python3.11 -m benchmarks.run --results=/repo/out", "/repo") == (
         "python -m benchmarks.run --results=out"
     )
     runner = "/root/venv/bin/python benchmarks/run.py --seeds 0 --results /tmp/results"  # nothing under a root
-    assert analyze.rerunnable(runner) == "python benchmarks/run.py --seeds 0 --results /tmp/results"
+    assert analyze.rerunnable(runner) == "python -m benchmarks.run --seeds 0 --results /tmp/results"
     report = f"# Benchmark\n\nRunner commands:\n\n```\n{runner}\n{zoo}\n```\n"
     assert analyze.relativise_report(report) == (
         "# Benchmark\n\nRunner commands:\n\n```\n"
-        "python benchmarks/run.py --seeds 0 --results /tmp/results\n" + expected + "\n```\n"
+        "python -m benchmarks.run --seeds 0 --results /tmp/results\n" + expected + "\n```\n"
     )
 
 

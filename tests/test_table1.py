@@ -69,8 +69,17 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
         json.dumps({"scores": {"Hopper-v5": {"mean": 0.0}, "Reacher-v5": {"mean": -40.0}}})
     )
     argv = ["--records", str(first), str(second), "--report", str(base / "docs" / "table1.md"), "--out", str(out)]
-    assert table1.main([*argv, "--results", str(base / "none"), "--bootstrap-reps", "200"]) == 0
+    with pytest.MonkeyPatch.context() as patch:
+        patch_grid_settings(patch)
+        assert table1.main([*argv, "--results", str(base / "none"), "--bootstrap-reps", "200"]) == 0
     return base / "docs"
+
+
+def patch_grid_settings(patch: pytest.MonkeyPatch) -> None:
+    """The grid's budget and evaluations as the synthetic records have them (make_result's), not 1M steps."""
+    patch.setattr(table1, "STEPS", 1000)
+    patch.setattr(table1, "EVAL_FREQ", 100)
+    patch.setattr(table1, "EVAL_EPISODES", 2)
 
 
 def test_summary_csv(report: Path) -> None:
@@ -103,22 +112,26 @@ def test_report(report: Path) -> None:
         assert heading in text
     assert "## Aggregate over the domains (rliable statistics)" in text and "## What users pick instead" in text
     # Table 1's layout: ours (mean ± std over seeds; the threshold with steps and episodes) beside the paper's.
-    assert "| Hopper-v5 | 2000 | ours: qprop | 2 | 2750.0 ± 353.6 | 400 ± 141 steps (8 ± 3 episodes), 2/2 |" in text
-    assert "| Hopper-v5 | 2000 | ours: trpo | 2 | 1499.5 ± 706.4 | not reached (0/2) |" in text
+    assert "| Hopper-v5 | 2000 | ours: qprop | 2 (0, 1) | 2750.0 ± 353.6 | 400 ± 141 steps (8 ± 3 episodes), 2/2 |" in text
+    assert "| Hopper-v5 | 2000 | ours: trpo | 2 (0, 1) | 1499.5 ± 706.4 | not reached (0/2) |" in text
     assert "| Hopper-v5 | 2000 | paper: TR-c-Q-Prop (Hopper-v1) | - | 2957 | 5945 episodes |" in text
     assert "| Humanoid-v5 | 2500 | paper: TRPO (Humanoid-v1) | - | 918 | >30000 episodes |" in text
     assert "| Ant-v5 | 3500 | ours: qprop | 0 | pending | pending |" in text
     assert "mujoco 4.1.0" in text
     # Progress: 7 of the 69 runs are in the grid (the synthetic seeds 0 and 1), none running (no results folder).
     assert "**7 of 69 done**, 0 running, 62 pending." in text
-    assert "| 1 | trpo_Reacher-v5_s0 | done | 100 | 80 |" in text
+    assert "| 1 | qprop_Reacher-v5_s0 | pending |  |  |" in text and "| 2 | trpo_Reacher-v5_s0 | done | 100 | 80 |" in text
     assert "CPU s per 1M steps" in text and "core-hours" in text
-    # The aggregate covers Hopper and Reacher, where TRPO and PPO both ran; QProp did not run Reacher.
+    # The aggregate covers Hopper, where QProp, TRPO and PPO all ran; Reacher waits for QProp.
     aggregate = json.loads((report / "table1" / "aggregate.json").read_text())
-    assert aggregate["envs"] == ["Hopper-v5", "Reacher-v5"]
-    assert aggregate["normalisation"]["Reacher-v5"]["low"] == -40.0 and aggregate["normalisation"]["Reacher-v5"]["high"] == -7
-    assert "qprop: no complete run on Reacher-v5" in aggregate["left_out"]
-    assert "Cells of the grid not in the aggregate yet (no finished run): qprop on Ant-v5" in text
+    assert aggregate["envs"] == ["Hopper-v5"] and set(aggregate["methods"]) == {"qprop", "trpo", "ppo"}
+    assert aggregate["normalisation"]["Hopper-v5"]["low"] == 0.0 and aggregate["normalisation"]["Hopper-v5"]["high"] == 2000
+    assert {(r["method"], r["baseline"]) for r in aggregate["probability_of_improvement"]} == {
+        ("qprop", "trpo"),
+        ("qprop", "ppo"),
+    }
+    assert "finished runs (mujoco 4.1.0): Hopper-v5 (1 of 7; waiting: Ant-v5 for qprop, trpo, ppo;" in text
+    assert "Reacher-v5 for qprop;" in text and "qprop-paper-code, run on HalfCheetah-v5 and Humanoid-v5 only" in text
     for name in ("curves.png", "performance_profiles.png"):
         assert (report / "table1" / name).stat().st_size > 10_000, name
         assert f"](table1/{name})" in text
@@ -152,8 +165,10 @@ def test_merge_refuses_conflicting_duplicates(tmp_path: Path) -> None:
 def test_grid_and_profile() -> None:
     names = table1.grid_names()
     assert len(names) == len(set(names)) == 69
-    assert names[:3] == ["trpo_Reacher-v5_s0", "ppo_Reacher-v5_s0", "trpo_Swimmer-v5_s0"]
-    assert names[42] == "qprop_Reacher-v5_s0" and names[-1] == "qprop-paper-code_Humanoid-v5_s2"
+    assert names[:4] == ["qprop_Reacher-v5_s0", "trpo_Reacher-v5_s0", "ppo_Reacher-v5_s0", "qprop_Swimmer-v5_s0"]
+    assert names[63] == "qprop-paper-code_HalfCheetah-v5_s0" and names[-1] == "qprop-paper-code_Humanoid-v5_s2"
+    paper_code = {spec.name: spec.hyperparams for spec in table1.grid_specs()}["qprop-paper-code_Humanoid-v5_s2"]
+    assert paper_code == ["analytic_scaling:'original'", "critic_order:'original'", "eta_mode:'conservative'"]
     scores = np.array([[0.0, 1.0], [2.0, 3.0]])  # 2 runs x 2 tasks
     assert table1.performance_profile(scores, np.array([-1.0, 0.5, 2.5, 3.0])).tolist() == [1.0, 0.75, 0.25, 0.0]
 
@@ -191,3 +206,46 @@ def test_cost_estimate_bases() -> None:
                 "trained_timesteps": 100_000}]  # fmt: skip
     assert table1.cpu_per_million(results) == {("qprop-paper-code", "Hopper-v5"): [500.0]}
     assert table1.cpu_per_million(results, by_algo=True) == {("qprop", "Hopper-v5"): [500.0]}
+
+
+def test_runs_unlike_the_grids_are_left_out(tmp_path: Path) -> None:
+    """
+    A recorded run that is not the grid's as the grid runs it is left out of every table and figure, and listed with
+    the reason: another budget, another mujoco than the pinned one, a paper-code run without its options, a run that
+    is not in the grid, evaluations that stop before the budget.
+    """
+    paper_code = {spec.name: spec.hyperparams for spec in table1.grid_specs()}["qprop-paper-code_HalfCheetah-v5_s0"]
+    kept = [make_record("trpo", "Hopper-v5", 0), make_record("ppo", "Hopper-v5", 0), make_record("qprop", "Hopper-v5", 0)]
+    right = {
+        **make_record("qprop", "Hopper-v5", 1),
+        "name": "qprop-paper-code_HalfCheetah-v5_s0",
+        "env": "HalfCheetah-v5",
+        "seed": 0,
+    }
+    kept.append({**right, "variant": "paper-code", "hyperparams_override": paper_code})
+    other_budget = {**make_record("qprop", "Hopper-v5", 1), "steps": 2000}
+    other_mujoco = make_record("trpo", "Hopper-v5", 1)
+    other_mujoco["versions"] = {**other_mujoco["versions"], "mujoco": "3.3.0"}
+    no_options = {**right, "name": "qprop-paper-code_HalfCheetah-v5_s1", "seed": 1, "variant": "paper-code"}
+    outside = {**make_record("trpo", "Reacher-v5", 0), "name": "trpo-big_Reacher-v5_s0", "variant": "big"}
+    stops = make_record("ppo", "Reacher-v5", 0)
+    stops["eval"] = {key: values[:5] for key, values in stops["eval"].items()}  # the last evaluation at 500 of 1000
+    records = write_records(tmp_path / "runs", [*kept, other_budget, other_mujoco, no_options, outside, stops])
+    out = tmp_path / "docs" / "table1"
+    out.mkdir(parents=True)
+    (out / "random_scores.json").write_text(json.dumps({"scores": {"Hopper-v5": {"mean": 0.0}}}))
+    argv = ["--records", str(records), "--report", str(tmp_path / "docs" / "table1.md"), "--out", str(out)]
+    with pytest.MonkeyPatch.context() as patch:
+        patch_grid_settings(patch)
+        assert table1.main([*argv, "--results", str(tmp_path / "none"), "--bootstrap-reps", "50"]) == 0
+    with (out / "summary.csv").open() as file:
+        names = {(row["algo"], row["env"], row["seed"]) for row in csv.DictReader(file)}
+    assert names == {("trpo", "Hopper-v5", "0"), ("ppo", "Hopper-v5", "0"), ("qprop", "Hopper-v5", "0"),
+                     ("qprop-paper-code", "HalfCheetah-v5", "0")}  # fmt: skip
+    text = (tmp_path / "docs" / "table1.md").read_text()
+    assert "**4 of 69 done**" in text
+    assert "qprop_Hopper-v5_s1 (steps 2000 (the grid's 1000))" in text
+    assert "trpo_Hopper-v5_s1 (mujoco 3.3.0 (the grid pins 4.1.0))" in text
+    assert "qprop-paper-code_HalfCheetah-v5_s1 (hyperparams_override [] (the grid's [" in text
+    assert "trpo-big_Reacher-v5_s0 (not a run of the grid)" in text
+    assert "ppo_Reacher-v5_s0 (its evaluations stop before the budget (the last within it: 500 steps))" in text
