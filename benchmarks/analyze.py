@@ -200,13 +200,14 @@ def result_root(result: dict[str, Any]) -> str | None:
 def relativise_report(text: str) -> str:
     """
     :return: a report analyze.py wrote before it emitted rerunnable commands, with each command line (a line that
-        starts with the absolute path of a python interpreter) rewritten by :func:`rerunnable`
+        starts with the absolute path of a python interpreter, or one that runs a script of the benchmarks, ``python
+        benchmarks/run.py ...``) rewritten by :func:`rerunnable`
     """
     lines = []
     for line in text.split("\n"):
         first = line.split(" ", 1)[0]
         is_command = Path(first).is_absolute() and PYTHON_NAME.fullmatch(Path(first).name)
-        lines.append(rerunnable(line) if is_command else line)
+        lines.append(rerunnable(line) if is_command or line.startswith("python benchmarks/") else line)
     return "\n".join(lines)
 
 

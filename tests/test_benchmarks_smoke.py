@@ -195,6 +195,8 @@ def test_rerunnable_commands() -> None:
         "# Benchmark\n\nRunner commands:\n\n```\n"
         "python -m benchmarks.run --seeds 0 --results /tmp/results\n" + expected + "\n```\n"
     )
+    relative = "python benchmarks/run.py --algos trpo --results benchmarks/results\n"  # as an older report has it
+    assert analyze.relativise_report(relative) == "python -m benchmarks.run --algos trpo --results benchmarks/results\n"
 
 
 def test_shards_partition_the_grid() -> None:
