@@ -438,9 +438,11 @@ def normalise(score: float, low: float, high: float) -> float:
 AGGREGATE_SCORES = {"curve_mean": "Mean of eval curve", "final_return": f"Final return (last {N_FINAL_EVALS} evals)"}
 
 
-def aggregate_selection(results: list[dict[str, Any]]) -> tuple[list[str], dict[str, list[list[dict[str, Any]]]], list[str]]:
+def aggregate_selection(
+    results: list[dict[str, Any]], baselines: Sequence[str] = BASELINES
+) -> tuple[list[str], dict[str, list[list[dict[str, Any]]]], list[str]]:
     """
-    Choose what the aggregate covers: the envs on which every baseline present (:data:`BASELINES`) has complete runs
+    Choose what the aggregate covers: the envs on which every baseline present (``baselines``) has complete runs
     (all envs if none is present), and the methods with complete runs on each of them, each with the same number of
     runs on every env (its lowest seeds, as rl-zoo3's plot_from_file truncates to the fewest).
 
@@ -453,7 +455,7 @@ def aggregate_selection(results: list[dict[str, Any]]) -> tuple[list[str], dict[
             by_method[method_of(result)][result["env"]].append(result)
         else:
             notes.append(f"{result['name']}: its evaluations stop early")
-    baselines = [method for method in BASELINES if method in by_method]
+    baselines = [method for method in baselines if method in by_method]
     all_envs = sorted({env for envs in by_method.values() for env in envs})
     envs = [env for env in all_envs if all(env in by_method[baseline] for baseline in baselines)]
     notes += [
@@ -497,16 +499,18 @@ def aggregate(
     reps: int = BOOTSTRAP_REPS,
     confidence: float = CONFIDENCE,
     seed: int = 0,
+    baselines: Sequence[str] = BASELINES,
 ) -> dict[str, Any]:
     """
     The aggregate over envs (see the module docstring): the IQM of the normalised scores of each method and the
-    probability of improvement of each QProp method over each baseline, with stratified bootstrap intervals.
+    probability of improvement of each QProp method over each of ``baselines`` (any methods: SB3's TRPO and PPO by
+    default, or a QProp variant, e.g. its eta = 0 line), with stratified bootstrap intervals.
 
     :return: what was aggregated and how (``envs``, ``methods``, ``normalisation``, ``bootstrap``, ``left_out``), the
         statistics (``iqm``, ``probability_of_improvement``: lists of records) and the normalised scores per method
         ``[run][env]``; with ``skipped`` (a reason) instead if there is nothing to aggregate
     """
-    envs, selected, notes = aggregate_selection(results)
+    envs, selected, notes = aggregate_selection(results, baselines)
     if not selected:
         return {"skipped": "no method has complete runs on every env that the baselines ran", "left_out": notes}
     normalisation, warnings = {}, []
@@ -529,7 +533,7 @@ def aggregate(
         for method, runs in selected.items():
             if not runs[0][0]["algo"].startswith("qprop"):  # QProp's methods (qprop, qprop-ppo, their variants)
                 continue
-            for baseline in (b for b in BASELINES if b in matrices):
+            for baseline in (b for b in baselines if b in matrices and b != method):
                 pair = [matrices[method], matrices[baseline]]
                 low, high = bootstrap_interval(probability_of_improvement, pair, **interval)
                 improvements.append(
@@ -551,6 +555,7 @@ def aggregate(
         "normalisation": normalisation,
         "scores": AGGREGATE_SCORES,
         "bootstrap": {**interval, "kind": "stratified over envs, percentile interval"},
+        "baselines": [b for b in baselines if b in selected],
         "iqm": iqms,
         "probability_of_improvement": improvements,
         "left_out": notes,
@@ -606,7 +611,7 @@ def aggregate_markdown(result: dict[str, Any]) -> str:
     improvements = {(r["score"], r["method"], r["baseline"]): r for r in result["probability_of_improvement"]}
     pairs = sorted(
         {(r["method"], r["baseline"]) for r in result["probability_of_improvement"]},
-        key=lambda pair: (method_sort_key(pair[0]), BASELINES.index(pair[1])),
+        key=lambda pair: (method_sort_key(pair[0]), result.get("baselines", BASELINES).index(pair[1])),
     )
     if pairs:
         lines += [
@@ -843,6 +848,7 @@ def analyze(
     references: dict[str, tuple[float, float]] | None = None,
     reps: int = BOOTSTRAP_REPS,
     diagnostics: Sequence[str] = (),
+    baselines: Sequence[str] = BASELINES,
 ) -> list[Path]:
     """
     Write figures, ``table.md``, ``results.md``, ``summary.csv``, ``aggregate.json`` and ``aggregate.csv`` for the
@@ -852,6 +858,7 @@ def analyze(
     :param references: normalisation of the aggregate (see :func:`reference_scores`)
     :param reps: bootstrap resamples of the aggregate's intervals
     :param diagnostics: ``train_log`` keys for a table of training diagnostics (:func:`diagnostics_markdown`)
+    :param baselines: the methods the probability of improvement is over (:func:`aggregate`)
     :return: the written files
     """
     results = load_results(results_dirs)
@@ -890,7 +897,7 @@ def analyze(
         tables += ["## Ablation (variants, with the plain runs of the same envs)", "", markdown_table(variant_rows), ""]
     if diagnostics:
         tables += [diagnostics_markdown(results, diagnostics)]
-    summary = aggregate(results, references, reps)
+    summary = aggregate(results, references, reps, baselines=baselines)
     tables.append(aggregate_markdown(summary))
     head = header(results, band, overrides)
     (out / "table.md").write_text(head + "\n" + "\n".join(tables))
@@ -966,6 +973,14 @@ def main(argv: list[str] | None = None) -> int:
         "iterations, then over seeds",
     )
     parser.add_argument(
+        "--baselines",
+        nargs="+",
+        default=BASELINES,
+        metavar="METHOD",
+        help="the methods whose envs the aggregate covers and over which it gives each QProp method's probability of "
+        f"improvement (default: {' '.join(BASELINES)}; e.g. ppo qprop-ppo-none)",
+    )
+    parser.add_argument(
         "--relativise",
         nargs="+",
         type=Path,
@@ -989,6 +1004,7 @@ def main(argv: list[str] | None = None) -> int:
             dict(args.reference),
             args.bootstrap_reps,
             args.diagnostics,
+            args.baselines,
         )
     except ValueError as error:  # a run with different results in two folders
         raise SystemExit(str(error)) from error

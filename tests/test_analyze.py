@@ -238,6 +238,25 @@ def test_aggregate_selection_and_references() -> None:
     assert "No aggregate:" in analyze.aggregate_markdown(none)
 
 
+def test_aggregate_over_chosen_baselines() -> None:
+    """
+    ``baselines`` may name a QProp variant (e.g. its eta = 0 line): each QProp method's probability of improvement is
+    then over it too, never over itself; qprop's curves are above qprop-same's on every seed, qprop-same's equal ppo's.
+    """
+    runs = [make_result(m, env, s) for m in ("qprop", "qprop-same", "ppo") for env in ENVS for s in range(2)]
+    result = analyze.aggregate(runs, reps=50, baselines=["ppo", "qprop-same"])
+    assert result["baselines"] == ["ppo", "qprop-same"] and result["envs"] == ENVS
+    improvements = {
+        (r["method"], r["baseline"]): r for r in result["probability_of_improvement"] if r["score"] == "curve_mean"
+    }
+    assert set(improvements) == {("qprop", "ppo"), ("qprop", "qprop-same"), ("qprop-same", "ppo")}
+    assert improvements[("qprop", "qprop-same")]["estimate"] == 1.0
+    # the same curves seed by seed: of the 4 pairs of runs, two are ties, one is above and one below
+    assert improvements[("qprop-same", "ppo")]["estimate"] == pytest.approx(0.5)
+    markdown = analyze.aggregate_markdown(result)
+    assert "| qprop | ppo |" in markdown and "| qprop | qprop-same |" in markdown
+
+
 def test_against_rliable() -> None:
     """The numbers of rliable itself, where it imports (rliable 1.2 needs arch<8, which fails under pandas 3)."""
     try:
