@@ -568,6 +568,20 @@ def constraints_markdown(results: list[dict[str, Any]], path: Path = CONSTRAINTS
     return "\n".join(lines)
 
 
+def sources_markdown(results: list[dict[str, Any]]) -> str:
+    """:return: the commits the runs ran from (their recorded ``git``), with how many runs each"""
+    counts: dict[str, int] = defaultdict(int)
+    for result in results:
+        info = result.get("git") or {}
+        commit = info.get("commit", "?")[:10] + (" (dirty: the tree had uncommitted changes)" if info.get("dirty") else "")
+        counts[commit] += 1
+    if not counts:
+        return "No finished run yet."
+    return (
+        "Source commits of the runs: " + "; ".join(f"{commit}: {n} run{'s' * (n != 1)}" for commit, n in counts.items()) + "."
+    )
+
+
 #: How a pending run's CPU seconds are estimated: from the CPU seconds per 1M steps of the finished runs that share
 #: the first of these with it (a test of the finished run's key and the pending run's), among the grid's own runs by
 #: (method, env), the runs of the other grids (``--throughput-records``) by (algorithm, env), or both by (algorithm,
@@ -844,6 +858,8 @@ def report(
         "## The exact environment",
         "",
         constraints_markdown(results),
+        "",
+        sources_markdown(results),
         "",
         "Runner commands of the recorded runs (from the repository root):",
         "",

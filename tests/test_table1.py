@@ -117,7 +117,7 @@ def test_report(report: Path) -> None:
     assert "| Hopper-v5 | 2000 | paper: TR-c-Q-Prop (Hopper-v1) | - | 2957 | 5945 episodes |" in text
     assert "| Humanoid-v5 | 2500 | paper: TRPO (Humanoid-v1) | - | 918 | >30000 episodes |" in text
     assert "| Ant-v5 | 3500 | ours: qprop | 0 | pending | pending |" in text
-    assert "mujoco 4.1.0" in text
+    assert "mujoco 4.1.0" in text and "Source commits of the runs: " in text
     # Progress: 7 of the 69 runs are in the grid (the synthetic seeds 0 and 1), none running (no results folder).
     assert "**7 of 69 done**, 0 running, 62 pending." in text
     assert "| 1 | qprop_Reacher-v5_s0 | pending |  |  |" in text and "| 2 | trpo_Reacher-v5_s0 | done | 100 | 80 |" in text
