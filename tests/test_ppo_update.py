@@ -13,7 +13,7 @@ from stable_baselines3.common.logger import configure
 
 from sb3_qprop import QProp
 from sb3_qprop.common.control_variate import learning_signal
-from sb3_qprop.common.surrogate import Surrogate
+from sb3_qprop.common.surrogate import Surrogate, ppo_active
 
 N_STEPS = 128
 NET_ARCH = dict(pi=[16, 16], vf=[16, 16])
@@ -127,6 +127,46 @@ def test_clipping_bounds_the_likelihood_ratio_term_only():
     assert float(th.cat([g.flatten() for g in analytic_gradients]).norm()) > 0
     for name, left, right in zip(names, both_gradients, analytic_gradients, strict=True):
         assert th.allclose(left, right, rtol=1e-5, atol=1e-8), name
+
+
+def test_clip_analytic_drops_the_analytic_term_where_the_ratio_term_is_clipped():
+    """
+    ppo_clip_analytic: at ratio 1 the objective is unchanged; away from theta_old the analytic term of the samples
+    that PPO clips is dropped, that of the others kept, and the ratio term is PPO's either way.
+    """
+    model = _qprop_ppo(eta_mode="standard")
+    model.estimate_policy_gradient()
+    data = next(model.rollout_buffer.get(batch_size=None))
+    batch = model._policy_batch(data, "standard")
+    signal, scale = learning_signal(batch.advantages, batch.taylor_advantages, batch.eta, normalize=True)
+    names, params = zip(*model.policy.actor_named_parameters(), strict=True)
+
+    def objective(clip_analytic, eta=batch.eta):
+        states, actions, old_log_prob = data.observations, data.actions, data.old_log_prob
+        surrogate = Surrogate(model.policy, states, actions, old_log_prob, signal, eta, scale, clip_analytic=clip_analytic)
+        return surrogate(0.2)[0]
+
+    assert th.equal(objective(True), objective(False))  # ratio 1: nothing is clipped
+    with th.no_grad():
+        model.policy.action_net.bias += 1.0  # move the policy: many ratios leave [0.8, 1.2]
+        ratio = th.exp(model.policy.get_distribution(data.observations).log_prob(data.actions) - data.old_log_prob)
+    active = ppo_active(ratio, signal, 0.2).bool()
+    assert 0.1 < float(active.float().mean()) < 0.9
+    # with the option: the ratio term of all samples, the analytic term of the active ones only
+    expected = objective(False, eta=th.where(active, batch.eta, th.zeros_like(batch.eta)))
+    assert th.allclose(objective(True), expected, rtol=1e-6)
+    assert not th.allclose(objective(False), expected, rtol=1e-6)
+    gradients = th.autograd.grad(objective(True), params)
+    for name, left, right in zip(names, gradients, th.autograd.grad(expected, params), strict=True):
+        assert th.allclose(left, right, rtol=1e-5, atol=1e-8), name
+
+
+def test_clip_analytic_trains_and_is_checked():
+    model = _qprop_ppo(eta_mode="standard", learning_starts=N_STEPS, ppo_clip_analytic=True)
+    model.learn(2 * N_STEPS)
+    assert model.ppo_clip_analytic is True and model._policy_step().clip_analytic is True
+    with pytest.raises(ValueError, match="ppo_clip_analytic must be True or False"):
+        _qprop_ppo(ppo_clip_analytic="yes")
 
 
 @pytest.mark.parametrize("eta_mode", ["conservative", "optimal"])

@@ -221,6 +221,7 @@ class PPOStep(PolicyStep):
     :param fit_value_function: fit V_phi in the loss (``ppo_value_fit="combined"``, SB3's PPO); otherwise the step
         leaves V_phi alone (``"separate"``)
     :param verbose: print the early stop at verbosity 1 or more
+    :param clip_analytic: drop the analytic term of the samples whose ratio term PPO clips (``ppo_clip_analytic``)
     """
 
     def __init__(
@@ -238,8 +239,10 @@ class PPOStep(PolicyStep):
         consistent_scaling: bool,
         fit_value_function: bool = True,
         verbose: int = 0,
+        clip_analytic: bool = False,
     ):
         self.fits_value_function = fit_value_function
+        self.clip_analytic = clip_analytic
         self.optimizers = (actor_optimizer, value_optimizer) if fit_value_function else (actor_optimizer,)
         self.scheduled_optimizers = (actor_optimizer,)
         self.n_epochs = n_epochs
@@ -280,6 +283,7 @@ class PPOStep(PolicyStep):
                     surrogate.nu,
                     replay_groups[group] if replay_groups is not None else None,
                     surrogate.interpolate_log_std,
+                    self.clip_analytic,
                 )
                 objective, distribution = minibatch_surrogate(clip_range)
                 log_ratio = distribution.log_prob(minibatch.actions) - minibatch.old_log_prob

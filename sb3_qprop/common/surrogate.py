@@ -47,6 +47,15 @@ class PolicyBatch(NamedTuple):
         return PolicyBatch(*(tensor[indices] for tensor in self))
 
 
+def ppo_active(ratio: th.Tensor, signal: th.Tensor, clip_range: float) -> th.Tensor:
+    """
+    :return: 1 for each sample whose term min(ratio l, clip(ratio, 1 -+ eps) l) has a gradient, 0 where PPO clips it
+        (ratio above 1 + eps with l > 0, or below 1 - eps with l < 0), as a float tensor
+    """
+    clipped = ((ratio > 1 + clip_range) & (signal > 0)) | ((ratio < 1 - clip_range) & (signal < 0))
+    return (~clipped).to(signal.dtype)
+
+
 def off_policy_objective(policy: SurrogatePolicy, states: th.Tensor, analytic_scale: float) -> th.Tensor:
     """c * mean_states[Q_w(s, mu_theta(s))], whose gradient is the off-policy term of Eq. 17 (times c)"""
     return analytic_scale * policy.qf(states, policy.mean_actions(states)).mean()
@@ -73,6 +82,9 @@ class Surrogate:
     :param nu: the weight of the off-policy term
     :param replay_observations: the replay states of the off-policy term (needed where nu > 0)
     :param interpolate_log_std: whether nu also weighs the log-std's gradient (see ``QProp``)
+    :param clip_analytic: with ``clip_range``, drop the analytic term of each sample whose likelihood-ratio term PPO
+        clips (``ppo_clip_analytic``), so that the control variate's two halves, -eta A_bar in l and its expectation
+        in the analytic term, stay on and off together; at ratio 1 nothing is clipped and the gradient is unchanged
     """
 
     policy: SurrogatePolicy
@@ -85,6 +97,7 @@ class Surrogate:
     nu: float = 0.0
     replay_observations: th.Tensor | None = None
     interpolate_log_std: bool = True
+    clip_analytic: bool = False
 
     @classmethod
     def of_batch(
@@ -96,6 +109,7 @@ class Surrogate:
         nu: float = 0.0,
         replay_observations: th.Tensor | None = None,
         interpolate_log_std: bool = True,
+        clip_analytic: bool = False,
     ) -> "Surrogate":
         """:return: the surrogate of ``batch``, with its learning signal l = A_hat - eta A_bar (Algorithm 1, line 12)"""
         signal, scale = learning_signal(batch.advantages, batch.taylor_advantages, batch.eta, normalize, consistent_scaling)
@@ -110,6 +124,7 @@ class Surrogate:
             nu,
             replay_observations,
             interpolate_log_std,
+            clip_analytic,
         )
 
     def on_policy_part(self, indices: th.Tensor | slice) -> "Surrogate":
@@ -135,7 +150,10 @@ class Surrogate:
         objective = likelihood_ratio_term(ratio, self.signal, clip_range)
         if bool((self.eta != 0).any()):
             mean_actions = distribution.distribution.mean  # type: ignore[attr-defined]
-            objective = objective + self.analytic_scale * (self.eta * self.policy.qf(self.observations, mean_actions)).mean()
+            eta = self.eta
+            if self.clip_analytic and clip_range is not None:
+                eta = eta * ppo_active(ratio.detach(), self.signal, clip_range)
+            objective = objective + self.analytic_scale * (eta * self.policy.qf(self.observations, mean_actions)).mean()
         if self.nu > 0:
             assert self.replay_observations is not None
             objective = (1 - self.nu) * objective + self.nu * self.off_policy_part(self.replay_observations)

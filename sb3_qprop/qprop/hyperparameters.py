@@ -113,6 +113,8 @@ def check_hyperparameters(model: "QProp") -> None:
             f"replay_buffer_kwargs has gamma={model.replay_buffer_kwargs['gamma']}, but gamma={model.gamma}: the "
             "critic's n-step targets would use another discount than the advantages (leave it out to use gamma)"
         )
+    if not isinstance(model.ppo_clip_analytic, bool):
+        raise ValueError(f"ppo_clip_analytic must be True or False, got {model.ppo_clip_analytic!r}")
     if not isinstance(model.async_critic, bool):
         raise ValueError(f"async_critic must be True or False, got {model.async_critic!r}")
     if model.async_critic_start_method not in START_METHODS:

@@ -106,6 +106,10 @@ class QProp(OnPolicyAlgorithm):
     :param ppo_value_fit: For ``policy_update="ppo"``: ``"combined"`` fits V_phi in PPO's loss (``vf_coef``, one
         gradient clipping with the actor's), as SB3's PPO; ``"separate"`` leaves it out of the loss and fits it after
         the policy step, as the other updates do (``n_value_updates`` epochs of minibatches, at ``learning_rate``)
+    :param ppo_clip_analytic: For ``policy_update="ppo"``: drop the analytic term of each sample whose likelihood-ratio
+        term PPO clips, so that the control variate's two halves stay on and off together across the epochs (default
+        False: the analytic term of every sample in every epoch). The first minibatch's gradient (ratio 1) is Q-Prop's
+        estimator either way
     :param normalize_advantage: Standardise the learning signal l = A_hat - eta A_bar
     :param analytic_scaling: With ``normalize_advantage``: ``"consistent"`` divides the analytic term by the same std
         (unbiased); ``"original"`` leaves it undivided, as the authors' code did (biased towards DDPG; Tucker et al., 2018)
@@ -188,6 +192,7 @@ class QProp(OnPolicyAlgorithm):
         vf_coef: float = 0.5,
         max_grad_norm: float = 0.5,
         ppo_value_fit: str = "combined",
+        ppo_clip_analytic: bool = False,
         normalize_advantage: bool = True,
         analytic_scaling: str = "consistent",
         critic_order: str = "critic_first",
@@ -243,6 +248,7 @@ class QProp(OnPolicyAlgorithm):
         self.vf_coef = vf_coef
         self.max_grad_norm = max_grad_norm
         self.ppo_value_fit = ppo_value_fit
+        self.ppo_clip_analytic = ppo_clip_analytic
         self.normalize_advantage = normalize_advantage
         self.analytic_scaling = analytic_scaling
         self.critic_order = critic_order
@@ -725,6 +731,7 @@ class QProp(OnPolicyAlgorithm):
             self.analytic_scaling == "consistent",
             fit_value_function=self.ppo_value_fit == "combined",
             verbose=self.verbose,
+            clip_analytic=self.ppo_clip_analytic,
         )
 
     def _fit_value_function(self) -> list[float]:
