@@ -35,8 +35,8 @@ import csv
 import json
 import os
 import re
+import shlex
 import sys
-from argparse import Namespace
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
@@ -66,8 +66,9 @@ METHODS = ["qprop", "trpo", "ppo", "qprop-paper-code"]
 PLAN = [(["qprop", "trpo", "ppo"], LAUNCH_ENVS), (["qprop-paper-code"], ["HalfCheetah-v5", "Humanoid-v5"])]
 #: The domains of the qprop-paper-code line (the two of the paper's Figure 3).
 PAPER_CODE_ENVS = PLAN[1][1]
-#: The methods of the aggregate: qprop-paper-code, on two domains only, is outside it by design.
-AGGREGATE_METHODS = ["qprop", "trpo", "ppo"]
+#: The methods of the aggregate (the plan's first command): qprop-paper-code, on two domains only, is outside it by
+#: design.
+AGGREGATE_METHODS = PLAN[0][0]
 #: The run.py variant of the qprop-paper-code line (runs named qprop-paper-code_<env>_s<seed>): the original code's
 #: weighting of the analytic term and its order of critic training (both biased), with the paper's conservative eta,
 #: whatever eta qprop.yml holds
@@ -141,21 +142,11 @@ COLORS = {"qprop": "C0", "trpo": "C1", "ppo": "C2", "qprop-paper-code": "C3"}
 
 
 def grid_specs() -> list[run.RunSpec]:
-    """:return: the grid's 69 runs, in launch order (run.py's :func:`build_grid` for each command of PLAN)"""
+    """:return: the grid's 69 runs, in launch order: run.py's :func:`build_grid` of each of :func:`plan_commands`"""
     specs = []
-    for algos, envs in PLAN:
-        paper_code = algos == ["qprop-paper-code"]  # QProp's variant "paper-code"
-        args = Namespace(
-            algos=["qprop"] if paper_code else algos,
-            envs=envs,
-            seeds=SEEDS,
-            hyperparams=[],
-            ablation=False,
-            variants=[PAPER_CODE_VARIANT.strip('"')] if paper_code else [],
-            variant_algos=["qprop"] if paper_code else [],
-            shard=None,
-        )
-        specs += run.build_grid(args)
+    for command in plan_commands():
+        words = shlex.split(command)[3:]  # after "python -m benchmarks.run"
+        specs += run.build_grid(run.build_parser().parse_args(words))
     return specs
 
 

@@ -154,6 +154,27 @@ class TrustRegionStep(PolicyStep):
         return False, 0.0
 
 
+class RestorePoint:
+    """
+    The parameters and optimizer states before a step of several updates (Adam's steps, PPO's minibatches): a
+    non-finite gradient at any update puts them back before it raises, so that the failed step changes nothing.
+    """
+
+    def __init__(self, params: list[nn.Parameter], optimizers: tuple[th.optim.Optimizer, ...]):
+        self.params = params
+        self.optimizers = optimizers
+        self.flat_params = th.nn.utils.parameters_to_vector(params).detach().clone()
+        self.optimizer_states = [copy.deepcopy(optimizer.state_dict()) for optimizer in optimizers]
+
+    def check_finite(self, flat_gradients: th.Tensor, what: str, num_timesteps: int) -> None:
+        """Raise a ValueError naming ``what`` if ``flat_gradients`` is not finite, after restoring the restore point."""
+        if not bool(th.isfinite(flat_gradients).all()):
+            copy_flat_into(self.params, self.flat_params)
+            for optimizer, state in zip(self.optimizers, self.optimizer_states, strict=True):
+                optimizer.load_state_dict(state)
+        check_finite(flat_gradients.cpu().numpy(), what, num_timesteps)
+
+
 class AdamStep(PolicyStep):
     """
     ``gradient_steps`` Adam steps on the surrogate (the paper's "vanilla" policy gradient update), stopping early beyond
@@ -169,16 +190,11 @@ class AdamStep(PolicyStep):
     def __call__(self, problem: PolicyStepProblem, logger: Logger) -> float:
         actor_params = problem.actor_params
         kl_div = 0.0
-        params_before = th.nn.utils.parameters_to_vector(actor_params).detach().clone()
-        optimizer_state_before = copy.deepcopy(self.optimizer.state_dict())
+        restore_point = RestorePoint(actor_params, (self.optimizer,))
         for _ in range(self.gradient_steps):
             objective, _ = problem.surrogate()
             gradients = th.autograd.grad(-objective, actor_params)
-            flat_gradients = flat(list(gradients))
-            if not bool(th.isfinite(flat_gradients).all()):
-                copy_flat_into(actor_params, params_before)
-                self.optimizer.load_state_dict(optimizer_state_before)
-            check_finite(flat_gradients.cpu().numpy(), "policy gradient", problem.num_timesteps)
+            restore_point.check_finite(flat(list(gradients)), "policy gradient", problem.num_timesteps)
             for param, gradient in zip(actor_params, gradients, strict=True):
                 param.grad = gradient
             self.optimizer.step()
@@ -266,9 +282,7 @@ class PPOStep(PolicyStep):
         replay_groups = replay.tensor_split(n_minibatches) if replay is not None else None
         losses: dict[str, list[float]] = {"pg": [], "value": [], "entropy": [], "clip": [], "kl": []}
         loss = th.zeros(())
-        # what a non-finite gradient restores before it raises: the minibatch steps before it are undone
-        params_before = th.nn.utils.parameters_to_vector(params).detach().clone()
-        optimizer_states_before = [copy.deepcopy(optimizer.state_dict()) for optimizer in self.optimizers]
+        restore_point = RestorePoint(params, self.optimizers)  # a non-finite gradient undoes the minibatch steps before it
         continue_training = True
         for epoch in range(self.n_epochs):
             losses["kl"] = []
@@ -307,12 +321,7 @@ class PPOStep(PolicyStep):
                         print(f"Early stopping at step {epoch} due to reaching max kl: {approx_kl:.2f}")
                     break
                 gradients = th.autograd.grad(loss, params)
-                flat_gradients = flat(list(gradients))
-                if not bool(th.isfinite(flat_gradients).all()):
-                    copy_flat_into(params, params_before)
-                    for optimizer, state in zip(self.optimizers, optimizer_states_before, strict=True):
-                        optimizer.load_state_dict(state)
-                check_finite(flat_gradients.cpu().numpy(), "PPO gradient", problem.num_timesteps)
+                restore_point.check_finite(flat(list(gradients)), "PPO gradient", problem.num_timesteps)
                 for param, gradient in zip(params, gradients, strict=True):
                     param.grad = gradient
                 th.nn.utils.clip_grad_norm_(params, self.max_grad_norm)
