@@ -746,8 +746,9 @@ def header(results: list[dict[str, Any]], band: str, overrides: dict[str, float]
     methods = sorted({method_of(r) for r in results}, key=method_sort_key)
     overrides = unique([(method_of(r), r["hyperparams_override"]) for r in results if r["hyperparams_override"]])
     envs = sorted({r["env"] for r in results})
+    algos = sorted({r["algo"] for r in results}, key=method_sort_key)
     lines = [
-        "# Benchmark: QProp vs TRPO vs PPO",
+        f"# Benchmark: {' vs '.join(algos)}",
         "",
         f"- Algorithms / methods: {', '.join(methods)}",
         f"- Environments: {', '.join(envs)}",

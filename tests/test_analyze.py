@@ -155,6 +155,7 @@ def test_bootstrap_interval() -> None:
 
 def test_table_column(out: Path) -> None:
     table = (out / "table.md").read_text()
+    assert table.startswith("# Benchmark: qprop vs trpo vs ppo\n")  # the algorithms that ran, in the report's order
     assert "| Max average return | Mean of eval curve (AUC / budget) | Final return (last 3 evals) |" in table
     assert "- Mean of eval curve (the sample-efficiency number): the area under each seed's eval-return curve" in table
     values = [expected_curve_mean("qprop", "Hopper-v5", seed) for seed in range(3)]
