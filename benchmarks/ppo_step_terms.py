@@ -9,6 +9,8 @@ step (all its epochs and minibatches) moves the policy on the batch states with
 - the **ratio** term only (the analytic term's eta set to 0 in every minibatch; the learning signal l = A_hat - eta
   A_bar unchanged),
 - the **analytic** term only (l set to 0),
+- both terms with the analytic term dropped where PPO clips the ratio term (**both, clip analytic**: the step of
+  ``ppo_clip_analytic=True``, whichever the model was trained with),
 
 each from the same parameters, optimizer states and random numbers (so the same minibatch order), with the critic
 frozen (no critic round: the step of one iteration on a given Q_w). Reported per case: the mean over the batch states
@@ -26,6 +28,7 @@ grid (docs/benchmarks/ppo_update.md)::
 
 import argparse
 import copy
+import dataclasses
 import json
 import sys
 from collections.abc import Iterator
@@ -42,7 +45,7 @@ from sb3_qprop import QProp
 from sb3_qprop.common.surrogate import Surrogate
 
 #: The cases: which terms of the loss the step keeps.
-CASES = ("both", "ratio only", "analytic only")
+CASES = ("both", "ratio only", "analytic only", "both, clip analytic")
 
 
 @contextmanager
@@ -52,11 +55,13 @@ def terms(case: str) -> Iterator[None]:
 
     def patched(cls: type[Surrogate], *args: Any, **kwargs: Any) -> Surrogate:
         s = of_batch(cls, *args, **kwargs)
-        if case == "both":
-            return s
-        signal = th.zeros_like(s.signal) if case == "analytic only" else s.signal
-        eta = th.zeros_like(s.eta) if case == "ratio only" else s.eta
-        return Surrogate(s.policy, s.observations, s.actions, s.old_log_prob, signal, eta, s.analytic_scale)
+        if case == "ratio only":
+            return dataclasses.replace(s, eta=th.zeros_like(s.eta))
+        if case == "analytic only":
+            return dataclasses.replace(s, signal=th.zeros_like(s.signal))
+        if case == "both, clip analytic":
+            return dataclasses.replace(s, clip_analytic=True)
+        return s
 
     Surrogate.of_batch = classmethod(patched)  # type: ignore[method-assign, assignment]
     try:
@@ -144,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.env}: one PPO step ({model.n_epochs} epochs, minibatches of {model.batch_size}, {model.n_steps} steps)")
     for case, row in report.items():
         print(
-            f"{case:14s} mean |d mu| {row['mean_abs_shift']:.4f}  KL {row['kl']:.4f}  "
+            f"{case:20s} mean |d mu| {row['mean_abs_shift']:.4f}  KL {row['kl']:.4f}  "
             f"cos(d mu, both's) {row['cosine_to_both']:.3f}"
         )
     if args.json:
