@@ -30,6 +30,8 @@ default:
   target_kl: null
   # PPO's default networks (QProp's own default actor is the paper's 100-50-25)
   policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh)"
+  # QProp-PPO's own: the analytic term dropped where PPO clips the ratio term (the default; docs/qprop.md)
+  ppo_clip_analytic: true
   # QProp's control variate and critic, as in qprop.yml's default (the cross-fitted optimal eta; the paper's critic,
   # Appendix D)
   eta_mode: 'optimal'

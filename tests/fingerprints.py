@@ -88,8 +88,11 @@ SETTINGS: dict[str, Setting] = {
     "async_fork": Setting(dict(async_critic=True, async_critic_start_method="fork")),
     "vec_normalize_2_envs": Setting(n_envs=2, vec_normalize=True),
     "eta_optimal": Setting(dict(eta_mode="optimal")),
-    "ppo": Setting(dict(policy_update="ppo", batch_size=16)),
-    "ppo_optimal_nu": Setting(dict(policy_update="ppo", eta_mode="optimal", nu=0.5, off_policy_batch_size=64)),
+    "ppo": Setting(dict(policy_update="ppo", batch_size=16, ppo_clip_analytic=False)),
+    "ppo_clip_analytic": Setting(dict(policy_update="ppo", batch_size=16, ppo_clip_analytic=True)),
+    "ppo_optimal_nu": Setting(
+        dict(policy_update="ppo", eta_mode="optimal", nu=0.5, off_policy_batch_size=64, ppo_clip_analytic=False)
+    ),
     # nu != 0 with the trust-region and Adam steps (nu="auto" also fingerprints its running moments)
     "nu_fixed_trust_region": Setting(
         dict(nu=0.5, replay_trust_region=True, interpolate_log_std=False, off_policy_batch_size=64, off_policy_window=128)

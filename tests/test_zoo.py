@@ -301,7 +301,7 @@ PPO_TUNED_KEYS += ("policy_kwargs", "normalize", "n_envs")
 def test_qprop_ppo_default_is_ppos():
     """
     qprop-ppo.yml: only a default entry, with PPO's class defaults (SB3's signature) for every argument QProp shares,
-    PPO's networks, and QProp's critic settings as qprop.yml's default has them.
+    PPO's networks, QProp's critic settings as qprop.yml's default has them, and QProp-PPO's ppo_clip_analytic.
     """
     entries = load_hyperparams("qprop-ppo")
     assert list(entries) == ["default"]  # every env's entry is the fallback's
@@ -315,7 +315,10 @@ def test_qprop_ppo_default_is_ppos():
     assert default["target_kl"] is None and default["policy_update"] == "ppo" and default["policy"] == "MlpPolicy"
     qprop_default = load_hyperparams("qprop")["default"]
     assert {key: default[key] for key in CRITIC_KEYS} == {key: qprop_default[key] for key in CRITIC_KEYS}
-    assert set(default) == ppo_args | set(CRITIC_KEYS) | {"policy", "n_timesteps", "policy_update", "policy_kwargs"}
+    own = {"policy", "n_timesteps", "policy_update", "policy_kwargs", "ppo_clip_analytic"}
+    assert set(default) == ppo_args | set(CRITIC_KEYS) | own
+    qprop_defaults = inspect.signature(QProp.__init__).parameters
+    assert default["ppo_clip_analytic"] is qprop_defaults["ppo_clip_analytic"].default is True  # written out, as shipped
     # PPO's networks (QProp's own default actor is the paper's 100-50-25): the same actor and V_phi as PPO's MlpPolicy
     env = make_vec_env(ENV)
     ppo, qprop = PPO("MlpPolicy", env).policy, QProp(env=env, **zoo_kwargs(default)).policy

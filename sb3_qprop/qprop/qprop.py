@@ -107,9 +107,9 @@ class QProp(OnPolicyAlgorithm):
         gradient clipping with the actor's), as SB3's PPO; ``"separate"`` leaves it out of the loss and fits it after
         the policy step, as the other updates do (``n_value_updates`` epochs of minibatches, at ``learning_rate``)
     :param ppo_clip_analytic: For ``policy_update="ppo"``: drop the analytic term of each sample whose likelihood-ratio
-        term PPO clips, so that the control variate's two halves stay on and off together across the epochs (default
-        False: the analytic term of every sample in every epoch). The first minibatch's gradient (ratio 1) is Q-Prop's
-        estimator either way
+        term PPO clips, so that the control variate's two halves stay on and off together across the epochs (the
+        default; measured in docs/benchmarks/ppo_update.md). ``False`` keeps the analytic term of every sample in every
+        epoch. The first minibatch's gradient (ratio 1) is Q-Prop's estimator either way
     :param normalize_advantage: Standardise the learning signal l = A_hat - eta A_bar
     :param analytic_scaling: With ``normalize_advantage``: ``"consistent"`` divides the analytic term by the same std
         (unbiased); ``"original"`` leaves it undivided, as the authors' code did (biased towards DDPG; Tucker et al., 2018)
@@ -192,7 +192,7 @@ class QProp(OnPolicyAlgorithm):
         vf_coef: float = 0.5,
         max_grad_norm: float = 0.5,
         ppo_value_fit: str = "combined",
-        ppo_clip_analytic: bool = False,
+        ppo_clip_analytic: bool = True,
         normalize_advantage: bool = True,
         analytic_scaling: str = "consistent",
         critic_order: str = "critic_first",
