@@ -11,7 +11,7 @@ from sb3_qprop import QProp
 
 def test_step_terms_from_the_same_state(tmp_path):
     model = QProp("MlpPolicy", "Pendulum-v1", policy_update="ppo", eta_mode="standard", n_steps=128, batch_size=32,
-                  n_epochs=3, clip_range=0.02, learning_rate=3e-3, learning_starts=128,
+                  n_epochs=3, clip_range=0.02, learning_rate=3e-3, learning_starts=128, ppo_clip_analytic=False,
                   policy_kwargs=dict(net_arch=dict(pi=[16], vf=[16])), seed=0)  # fmt: skip
     model.learn(2 * 128)  # the critic has trained: eta = 1, so the analytic term is on
     ppo_step_terms.collect_batch(model, seed=1)
