@@ -6,7 +6,7 @@ off-policy term of Eq. 17), as a function of the policy, the batch, the control 
 (:mod:`sb3_qprop.common.policy_step`) maximise it.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple, Protocol
 
 import torch as th
@@ -128,15 +128,19 @@ class Surrogate:
         )
 
     def on_policy_part(self, indices: th.Tensor | slice) -> "Surrogate":
-        """:return: the on-policy part (nu = 0) of the surrogate on the samples ``indices``, with the same l and c"""
-        return Surrogate(
-            self.policy,
-            self.observations[indices],
-            self.actions[indices],
-            self.old_log_prob[indices],
-            self.signal[indices],
-            self.eta[indices],
-            self.analytic_scale,
+        """
+        :return: the on-policy part (nu = 0) of the surrogate on the samples ``indices``, with the same l and c (and
+            its other settings, ``clip_analytic`` included)
+        """
+        return replace(
+            self,
+            observations=self.observations[indices],
+            actions=self.actions[indices],
+            old_log_prob=self.old_log_prob[indices],
+            signal=self.signal[indices],
+            eta=self.eta[indices],
+            nu=0.0,
+            replay_observations=None,
         )
 
     def off_policy_part(self, states: th.Tensor) -> th.Tensor:
