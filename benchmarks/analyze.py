@@ -17,7 +17,9 @@ in two folders is refused), and writes into ``--out``:
   envs (see below);
 - ``results.md``: the same header and tables, with the figures;
 - ``summary.csv``: the table's numbers, one row per (env, method);
-- ``aggregate.json`` and ``aggregate.csv``: the aggregate over envs.
+- ``aggregate.json`` and ``aggregate.csv``: the aggregate over envs;
+- with ``--page PAGE ...``: the tables that each page marks, filled in place (see :func:`fill_page`), so that a
+  benchmark page's summary tables come from the runs and are never typed by hand.
 
 Mean of the evaluation curve (the sample-efficiency number): the area under the eval-return curve from step 0 to the
 budget, divided by the budget. The curve is the linear interpolation of the evaluations (step, mean return), with the
@@ -354,6 +356,65 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
         )
     note = stopped_early_note(rows)
     return "\n".join(lines + (["", note] if note else []))
+
+
+#: The per-seed values of :func:`summarize`'s rows that a page's table can show (:func:`wide_markdown`).
+PAGE_COLUMNS = {"curve_mean": "_curve_means", "max_return": "_max_returns", "final_return": "_final_returns"}
+
+#: A table that a page asks :func:`fill_page` for: ``<!-- analyze: SPEC -->``, the table, ``<!-- /analyze -->``.
+PAGE_TABLE = re.compile(r"(?P<open><!-- analyze: (?P<spec>[^\n]*?) -->\n)(?P<body>.*?)(?P<close><!-- /analyze -->)", re.S)
+
+
+def wide_markdown(rows: list[dict[str, Any]], column: str, methods: Sequence[tuple[str, str]], envs: Sequence[str]) -> str:
+    """
+    :param column: a key of :data:`PAGE_COLUMNS`
+    :param methods: ``(method, label)`` per column of the table, in order
+    :param envs: one line per env, in order
+    :return: a markdown table, one line per env and one column per method: the mean ± std over the seeds of each
+        seed's ``column``, their number in brackets (``-`` where the method has no run on the env)
+    """
+    if column not in PAGE_COLUMNS:
+        raise ValueError(f"unknown column {column!r}: expected one of {', '.join(PAGE_COLUMNS)}")
+    by_key = {(row["env"], row["method"]): row for row in rows}
+    for method, _ in methods:
+        if not any(row["method"] == method for row in rows):
+            raise ValueError(f"no runs of method {method!r}: the runs have {', '.join(unique([r['method'] for r in rows]))}")
+    lines = ["| Env | " + " | ".join(label for _, label in methods) + " |", "|---|" + "---:|" * len(methods)]
+    for env in envs:
+        cells = []
+        for method, _ in methods:
+            row = by_key.get((env, method))
+            values = [] if row is None else row[PAGE_COLUMNS[column]]
+            cells.append(f"{mean_std(values, 0)} ({len(values)})" if values else "-")
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def fill_page(text: str, rows: list[dict[str, Any]]) -> str:
+    """
+    Fill the tables that a markdown page marks. Each is asked for by a comment line
+    ``<!-- analyze: COLUMN envs=ENV,ENV METHOD="LABEL" ... -->`` (shell words: COLUMN a key of
+    :data:`PAGE_COLUMNS`, then the envs, one line each, and one column per method, in order) and ends at the line
+    ``<!-- /analyze -->``; what lies between is replaced by :func:`wide_markdown`'s table. The rest of the page is
+    left as it is, so running it twice changes nothing.
+
+    :return: the page with its marked tables filled
+    :raise ValueError: for a malformed spec, an unknown column or method
+    """
+
+    def table(match: re.Match[str]) -> str:
+        words = shlex.split(match["spec"])
+        if not words or any("=" not in word for word in words[1:]):
+            raise ValueError(f"page table {match['spec']!r}: expected COLUMN envs=ENV,... METHOD=LABEL ...")
+        pairs = [tuple(word.split("=", 1)) for word in words[1:]]
+        envs = [value.split(",") for key, value in pairs if key == "envs"]
+        methods = [(key, value) for key, value in pairs if key != "envs"]
+        if len(envs) != 1 or not methods:
+            raise ValueError(f"page table {match['spec']!r}: expected one envs=ENV,... and at least one METHOD=LABEL")
+        body = wide_markdown(rows, words[0], methods, envs[0])
+        return match["open"] + body + "\n" + match["close"]
+
+    return PAGE_TABLE.sub(table, text)
 
 
 def iqm(scores: np.ndarray) -> float:
@@ -850,6 +911,7 @@ def analyze(
     reps: int = BOOTSTRAP_REPS,
     diagnostics: Sequence[str] = (),
     baselines: Sequence[str] = BASELINES,
+    pages: Sequence[Path] = (),
 ) -> list[Path]:
     """
     Write figures, ``table.md``, ``results.md``, ``summary.csv``, ``aggregate.json`` and ``aggregate.csv`` for the
@@ -860,13 +922,15 @@ def analyze(
     :param reps: bootstrap resamples of the aggregate's intervals
     :param diagnostics: ``train_log`` keys for a table of training diagnostics (:func:`diagnostics_markdown`)
     :param baselines: the methods the probability of improvement is over (:func:`aggregate`)
+    :param pages: markdown pages whose marked tables to fill in place (:func:`fill_page`)
     :return: the written files
     """
     results = load_results(results_dirs)
     if not results:
         raise SystemExit(f"no result.json in {results_dirs}")
-    out.mkdir(parents=True, exist_ok=True)
     rows = summarize(results, overrides)
+    filled = {page: fill_page(page.read_text(), rows) for page in pages}  # before any file is written
+    out.mkdir(parents=True, exist_ok=True)
     written = []
     figures: list[tuple[str, str]] = []
     by_env: dict[str, dict[str, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
@@ -912,6 +976,9 @@ def analyze(
     (out / "aggregate.json").write_text(json.dumps(summary, indent=1) + "\n")
     write_aggregate_csv(summary, out / "aggregate.csv")
     written += [out / name for name in ("table.md", "results.md", "summary.csv", "aggregate.json", "aggregate.csv")]
+    for page, text in filled.items():
+        page.write_text(text)
+        written.append(page)
     return written
 
 
@@ -990,6 +1057,15 @@ def main(argv: list[str] | None = None) -> int:
         help="instead of analysing: rewrite, in place, the commands of reports written by an older analyze.py "
         "(table.md, results.md) as commands to rerun from the repository root",
     )
+    parser.add_argument(
+        "--page",
+        nargs="+",
+        type=Path,
+        default=[],
+        metavar="PAGE",
+        help="also fill, in place, the tables these markdown pages mark with <!-- analyze: COLUMN envs=ENV,... "
+        'METHOD="LABEL" ... --> ... <!-- /analyze --> (COLUMN: curve_mean, max_return or final_return)',
+    )
     args = parser.parse_args(argv)
     if args.relativise:
         for path in args.relativise:
@@ -1006,8 +1082,9 @@ def main(argv: list[str] | None = None) -> int:
             args.bootstrap_reps,
             args.diagnostics,
             args.baselines,
+            args.page,
         )
-    except ValueError as error:  # a run with different results in two folders
+    except ValueError as error:  # a run with different results in two folders, or a page's malformed table
         raise SystemExit(str(error)) from error
     for path in written:
         print(path)

@@ -303,3 +303,60 @@ def test_diagnostics_in_report(results: Path, out: Path, tmp_path: Path) -> None
     for name in ("table.md", "results.md"):
         assert "## Training diagnostics" in (tmp_path / name).read_text()
         assert "## Training diagnostics" not in (out / name).read_text()
+
+
+PAGE = """# A page
+
+Prose that stays.
+
+<!-- analyze: curve_mean envs=Pendulum-v1,Hopper-v5,Ant-v5 ppo="SB3 PPO" qprop="QProp, the default" -->
+| typed by hand, replaced |
+<!-- /analyze -->
+
+<!-- analyze: max_return envs=Hopper-v5 trpo=TRPO -->
+<!-- /analyze -->
+Tail.
+"""
+
+
+def test_fill_page(results: Path, tmp_path: Path) -> None:
+    """--page fills each marked table from the runs (mean ± std (n) per env and method) and leaves the rest."""
+    page = tmp_path / "page.md"
+    page.write_text(PAGE)
+    assert analyze.main(["--results", str(results), "--out", str(tmp_path / "out"), "--bootstrap-reps", "50",
+                         "--page", str(page)]) == 0  # fmt: skip
+    text = page.read_text()
+    assert "typed by hand" not in text and text.startswith("# A page\n\nProse that stays.\n\n") and text.endswith("Tail.\n")
+    qprop = [expected_curve_mean("qprop", "Hopper-v5", seed) for seed in range(3)]
+    ppo = [expected_curve_mean("ppo", "Hopper-v5", seed) for seed in range(3)]  # seed 3 stops early: left out
+    pendulum = [expected_curve_mean("qprop", "Pendulum-v1", seed) for seed in range(3)]
+    cell = lambda values: f"{np.mean(values):.0f} ± {np.std(values, ddof=1):.0f} (3)"  # noqa: E731
+    assert "| Env | SB3 PPO | QProp, the default |\n|---|---:|---:|\n" in text
+    lines = text.splitlines()
+    assert lines.index("| Env | SB3 PPO | QProp, the default |") < lines.index(f"| Hopper-v5 | {cell(ppo)} | {cell(qprop)} |")
+    assert lines[lines.index("| Env | SB3 PPO | QProp, the default |") + 2].startswith("| Pendulum-v1 | ")
+    assert f"| {cell(pendulum)} |" in text
+    assert "| Ant-v5 | - | - |" in text  # no runs on the env
+    # Max return of TRPO on Hopper: the eval at the budget, 100 + (1.0, 1.1, 1.2) * 1000.
+    table = "| Env | TRPO |\n|---|---:|\n| Hopper-v5 | 1200 ± 100 (3) |\n"
+    assert f"<!-- analyze: max_return envs=Hopper-v5 trpo=TRPO -->\n{table}<!-- /analyze -->\nTail." in text
+    rows = analyze.summarize(common.load_results([results]))
+    assert analyze.fill_page(text, rows) == text  # idempotent
+
+
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        ("mean envs=Hopper-v5 ppo=PPO", "unknown column 'mean'"),
+        ("curve_mean envs=Hopper-v5 sac=SAC", "no runs of method 'sac'"),
+        ("curve_mean ppo=PPO", "expected one envs="),
+        ("curve_mean envs=Hopper-v5 ppo", "expected COLUMN"),
+    ],
+)
+def test_fill_page_errors(results: Path, tmp_path: Path, spec: str, message: str) -> None:
+    """A malformed page table stops the analysis before it writes anything, the page included."""
+    page = tmp_path / "page.md"
+    page.write_text(f"<!-- analyze: {spec} -->\n<!-- /analyze -->\n")
+    with pytest.raises(SystemExit, match=message):
+        analyze.main(["--results", str(results), "--out", str(tmp_path / "out"), "--page", str(page)])
+    assert not (tmp_path / "out").exists() and page.read_text() == f"<!-- analyze: {spec} -->\n<!-- /analyze -->\n"
