@@ -88,10 +88,22 @@ SETTINGS: dict[str, Setting] = {
     "async_fork": Setting(dict(async_critic=True, async_critic_start_method="fork")),
     "vec_normalize_2_envs": Setting(n_envs=2, vec_normalize=True),
     "eta_optimal": Setting(dict(eta_mode="optimal")),
-    "ppo": Setting(dict(policy_update="ppo", batch_size=16, ppo_clip_analytic=False)),
-    "ppo_clip_analytic": Setting(dict(policy_update="ppo", batch_size=16, ppo_clip_analytic=True)),
+    # PPO's update, with V_phi in PPO's combined loss (the default until V_phi's own fit after the step replaced it)
+    "ppo": Setting(dict(policy_update="ppo", batch_size=16, ppo_clip_analytic=False, ppo_value_fit="combined")),
+    "ppo_clip_analytic": Setting(dict(policy_update="ppo", batch_size=16, ppo_clip_analytic=True, ppo_value_fit="combined")),
     "ppo_optimal_nu": Setting(
-        dict(policy_update="ppo", eta_mode="optimal", nu=0.5, off_policy_batch_size=64, ppo_clip_analytic=False)
+        dict(
+            policy_update="ppo",
+            eta_mode="optimal",
+            nu=0.5,
+            off_policy_batch_size=64,
+            ppo_clip_analytic=False,
+            ppo_value_fit="combined",
+        )
+    ),
+    # ... and with V_phi fitted after the step, n_value_updates epochs (10, n_epochs' default)
+    "ppo_separate": Setting(
+        dict(policy_update="ppo", batch_size=16, ppo_clip_analytic=True, ppo_value_fit="separate", n_value_updates=10)
     ),
     # nu != 0 with the trust-region and Adam steps (nu="auto" also fingerprints its running moments)
     "nu_fixed_trust_region": Setting(
