@@ -30,8 +30,11 @@ default:
   target_kl: null
   # PPO's default networks (QProp's own default actor is the paper's 100-50-25)
   policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh)"
-  # QProp-PPO's own: the analytic term dropped where PPO clips the ratio term (the default; docs/qprop.md)
+  # QProp-PPO's own (the defaults; docs/qprop.md, measured in docs/benchmarks/ppo_update.md): the analytic term
+  # dropped where PPO clips the ratio term, and V_phi fitted after the PPO step rather than in its combined loss, for
+  # n_value_updates epochs (left out: it follows n_epochs, the epochs PPO's loss gives V_phi; vf_coef is then unused)
   ppo_clip_analytic: true
+  ppo_value_fit: 'separate'
   # QProp's control variate and critic, as in qprop.yml's default (the cross-fitted optimal eta; the paper's critic,
   # Appendix D)
   eta_mode: 'optimal'

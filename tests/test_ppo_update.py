@@ -50,13 +50,14 @@ def _actor_and_value(state: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
 @pytest.mark.parametrize("normalize_advantage", [True, False])
 def test_without_control_variate_it_is_sb3_ppo(normalize_advantage):
     """
-    eta_mode="none", nu=0: on the same policy and batch, in one minibatch (so that the order does not matter), one
-    epoch of QProp's PPO update moves actor and V_phi exactly as SB3's PPO.train() does: the same clipped loss, value
-    loss, entropy bonus, gradient clipping and Adam.
+    eta_mode="none", nu=0, ppo_value_fit="combined": on the same policy and batch, in one minibatch (so that the order
+    does not matter), one epoch of QProp's PPO update moves actor and V_phi exactly as SB3's PPO.train() does: the same
+    clipped loss, value loss, entropy bonus, gradient clipping and Adam.
     """
     kwargs = dict(n_epochs=1, batch_size=N_STEPS, ent_coef=0.01, vf_coef=0.5, max_grad_norm=0.3, clip_range=0.1)
     # the critic never trains (learning_starts beyond the run): nothing but the PPO step changes the policy
-    model = _qprop_ppo(eta_mode="none", learning_starts=10_000, normalize_advantage=normalize_advantage, **kwargs)
+    model = _qprop_ppo(eta_mode="none", learning_starts=10_000, normalize_advantage=normalize_advantage,
+                       ppo_value_fit="combined", **kwargs)  # fmt: skip
     snapshot = _Snapshot()
     model.learn(N_STEPS, callback=snapshot)
 
@@ -294,3 +295,12 @@ def test_float_clip_range_set_on_the_model(tmp_path):
     clip = pd.read_csv(tmp_path / "progress.csv")["train/clip_range"].dropna()  # the first iteration's, dumped
     assert len(clip) == 1 and clip.iloc[0] == 0.1
     assert model.logger.name_to_value["train/clip_range"] == 0.1  # the second's, not dumped yet
+
+
+def test_value_fit_defaults():
+    """V_phi is fitted after the PPO step by default, for n_epochs epochs (SB3 PPO's); other updates keep TRPO's 10."""
+    assert _qprop_ppo(n_epochs=7).ppo_value_fit == "separate"
+    assert _qprop_ppo(n_epochs=7).n_value_updates == 7
+    assert _qprop_ppo(n_epochs=7, n_value_updates=3).n_value_updates == 3
+    assert _qprop_ppo(n_epochs=7, policy_update="trpo").n_value_updates == 10
+    assert _qprop_ppo(n_epochs=7, policy_update="adam", n_value_updates=0).n_value_updates == 0

@@ -301,7 +301,8 @@ PPO_TUNED_KEYS += ("policy_kwargs", "normalize", "n_envs")
 def test_qprop_ppo_default_is_ppos():
     """
     qprop-ppo.yml: only a default entry, with PPO's class defaults (SB3's signature) for every argument QProp shares,
-    PPO's networks, QProp's critic settings as qprop.yml's default has them, and QProp-PPO's ppo_clip_analytic.
+    PPO's networks, QProp's critic settings as qprop.yml's default has them, and QProp-PPO's ppo_clip_analytic and
+    ppo_value_fit (n_value_updates left out: it follows n_epochs).
     """
     entries = load_hyperparams("qprop-ppo")
     assert list(entries) == ["default"]  # every env's entry is the fallback's
@@ -315,10 +316,12 @@ def test_qprop_ppo_default_is_ppos():
     assert default["target_kl"] is None and default["policy_update"] == "ppo" and default["policy"] == "MlpPolicy"
     qprop_default = load_hyperparams("qprop")["default"]
     assert {key: default[key] for key in CRITIC_KEYS} == {key: qprop_default[key] for key in CRITIC_KEYS}
-    own = {"policy", "n_timesteps", "policy_update", "policy_kwargs", "ppo_clip_analytic"}
+    own = {"policy", "n_timesteps", "policy_update", "policy_kwargs", "ppo_clip_analytic", "ppo_value_fit"}
     assert set(default) == ppo_args | set(CRITIC_KEYS) | own
     qprop_defaults = inspect.signature(QProp.__init__).parameters
     assert default["ppo_clip_analytic"] is qprop_defaults["ppo_clip_analytic"].default is True  # written out, as shipped
+    assert default["ppo_value_fit"] == qprop_defaults["ppo_value_fit"].default == "separate"
+    assert QProp(env=ENV, **zoo_kwargs({**default, "n_epochs": 20})).n_value_updates == 20  # follows n_epochs
     # PPO's networks (QProp's own default actor is the paper's 100-50-25): the same actor and V_phi as PPO's MlpPolicy
     env = make_vec_env(ENV)
     ppo, qprop = PPO("MlpPolicy", env).policy, QProp(env=env, **zoo_kwargs(default)).policy

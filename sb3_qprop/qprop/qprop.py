@@ -79,7 +79,8 @@ class QProp(OnPolicyAlgorithm):
     :param learning_rate: Learning rate of the value function V_phi (Adam); can be a schedule
     :param n_steps: Steps per environment per iteration (batch size = ``n_steps * n_envs``; paper: 1000, 5000, 25000)
     :param batch_size: Minibatch size of the value function fit (and of PPO's epochs)
-    :param n_value_updates: Epochs of value function fitting per iteration (``n_critic_updates`` in sb3-contrib TRPO)
+    :param n_value_updates: Epochs of value function fitting per iteration (``n_critic_updates`` in sb3-contrib TRPO);
+        ``None``: 10, and with ``policy_update="ppo"`` ``n_epochs``, the epochs that SB3's PPO gives V_phi
     :param gamma: Discount factor
     :param gae_lambda: GAE lambda (paper: 0.97)
     :param eta_mode: The control variate: ``"conservative"`` (eta = 1[A_hat A_bar > 0], the paper's), ``"aggressive"``
@@ -103,9 +104,11 @@ class QProp(OnPolicyAlgorithm):
     :param ent_coef: For ``policy_update="ppo"``: entropy coefficient of the loss
     :param vf_coef: For ``policy_update="ppo"``: value-function coefficient of the loss
     :param max_grad_norm: For ``policy_update="ppo"``: the maximum norm of the loss's gradient (actor and V_phi)
-    :param ppo_value_fit: For ``policy_update="ppo"``: ``"combined"`` fits V_phi in PPO's loss (``vf_coef``, one
-        gradient clipping with the actor's), as SB3's PPO; ``"separate"`` leaves it out of the loss and fits it after
-        the policy step, as the other updates do (``n_value_updates`` epochs of minibatches, at ``learning_rate``)
+    :param ppo_value_fit: For ``policy_update="ppo"``: ``"separate"`` (the default; measured in
+        docs/benchmarks/ppo_update.md) leaves V_phi out of PPO's loss and fits it after the policy step, as the other
+        updates do (``n_value_updates`` epochs of minibatches, at ``learning_rate``); ``"combined"`` fits it in PPO's
+        loss (``vf_coef``, one gradient clipping with the actor's), as SB3's PPO: with ``eta_mode="none"`` and
+        ``nu=0`` QProp is then SB3's PPO
     :param ppo_clip_analytic: For ``policy_update="ppo"``: drop the analytic term of each sample whose likelihood-ratio
         term PPO clips, so that the control variate's two halves stay on and off together across the epochs (the
         default; measured in docs/benchmarks/ppo_update.md). ``False`` keeps the analytic term of every sample in every
@@ -174,7 +177,7 @@ class QProp(OnPolicyAlgorithm):
         learning_rate: float | Schedule = 1e-3,
         n_steps: int = 5000,
         batch_size: int = 128,
-        n_value_updates: int = 10,
+        n_value_updates: int | None = None,
         gamma: float = 0.99,
         gae_lambda: float = 0.97,
         eta_mode: str = "conservative",
@@ -191,7 +194,7 @@ class QProp(OnPolicyAlgorithm):
         ent_coef: float = 0.0,
         vf_coef: float = 0.5,
         max_grad_norm: float = 0.5,
-        ppo_value_fit: str = "combined",
+        ppo_value_fit: str = "separate",
         ppo_clip_analytic: bool = True,
         normalize_advantage: bool = True,
         analytic_scaling: str = "consistent",
@@ -230,7 +233,8 @@ class QProp(OnPolicyAlgorithm):
         # n_steps, gamma and gae_lambda are checked too; OnPolicyAlgorithm sets them again to the same values.
         self.n_steps = n_steps
         self.batch_size = batch_size
-        self.n_value_updates = n_value_updates
+        # None: the epochs of V_phi's fit in the algorithm the update comes from (sb3-contrib TRPO's 10, SB3 PPO's n_epochs)
+        self.n_value_updates = (n_epochs if policy_update == "ppo" else 10) if n_value_updates is None else n_value_updates
         self.gamma = gamma
         self.gae_lambda = gae_lambda
         self.eta_mode = eta_mode
