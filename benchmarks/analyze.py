@@ -251,6 +251,7 @@ def seed_stats(result: dict[str, Any], threshold: float | None) -> dict[str, Any
         "steps_to_threshold": step,
         "episodes_to_threshold": None if step is None else episodes_by(result, step),
         "wall_time_s": result["wall_time_s"],
+        "cpu_time_s": result.get("cpu_time_s"),  # recorded since the runner measured it
     }
 
 
@@ -302,6 +303,7 @@ def summarize(results: list[dict[str, Any]], overrides: dict[str, float] | None 
                     if not s["reaches_budget"]
                 ],
                 "_final_returns": final_returns,
+                "_cpu_minutes": [s["cpu_time_s"] / 60 for s in stats if s["cpu_time_s"] is not None],
                 "_steps": steps,
                 "_episodes": episodes,
             }
@@ -359,7 +361,12 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
 
 
 #: The per-seed values of :func:`summarize`'s rows that a page's table can show (:func:`wide_markdown`).
-PAGE_COLUMNS = {"curve_mean": "_curve_means", "max_return": "_max_returns", "final_return": "_final_returns"}
+PAGE_COLUMNS = {
+    "curve_mean": "_curve_means",
+    "max_return": "_max_returns",
+    "final_return": "_final_returns",
+    "cpu_minutes": "_cpu_minutes",  # each run's CPU time (its record's cpu_time_s), runs without one left out
+}
 
 #: A table that a page asks :func:`fill_page` for: ``<!-- analyze: SPEC -->``, the table, ``<!-- /analyze -->``.
 PAGE_TABLE = re.compile(r"(?P<open><!-- analyze: (?P<spec>[^\n]*?) -->\n)(?P<body>.*?)(?P<close><!-- /analyze -->)", re.S)
@@ -1064,7 +1071,7 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         metavar="PAGE",
         help="also fill, in place, the tables these markdown pages mark with <!-- analyze: COLUMN envs=ENV,... "
-        'METHOD="LABEL" ... --> ... <!-- /analyze --> (COLUMN: curve_mean, max_return or final_return)',
+        'METHOD="LABEL" ... --> ... <!-- /analyze --> (COLUMN: curve_mean, max_return, final_return or cpu_minutes)',
     )
     args = parser.parse_args(argv)
     if args.relativise:

@@ -55,6 +55,7 @@ def make_result(method: str, env: str, seed: int, last_eval: int = BUDGET) -> di
         },
         "train_episodes": {"timesteps": [200, 400, 600, 800, 1000], "episodes": [1, 2, 3, 4, 5]},
         "wall_time_s": 60.0,
+        "cpu_time_s": 600.0 + 60 * seed,
         "command": f"/venv/bin/python -m sb3_qprop.zoo train --algo {algo} --env {env} -f /repo/benchmarks/runs/{name}",
         "runner_command": "/venv/bin/python -m benchmarks.run --results /repo/benchmarks/results",
         "root": "/repo",
@@ -316,6 +317,9 @@ Prose that stays.
 <!-- analyze: max_return envs=Hopper-v5 trpo=TRPO -->
 <!-- /analyze -->
 Tail.
+
+<!-- analyze: cpu_minutes envs=Hopper-v5 trpo=TRPO -->
+<!-- /analyze -->
 """
 
 
@@ -326,7 +330,10 @@ def test_fill_page(results: Path, tmp_path: Path) -> None:
     assert analyze.main(["--results", str(results), "--out", str(tmp_path / "out"), "--bootstrap-reps", "50",
                          "--page", str(page)]) == 0  # fmt: skip
     text = page.read_text()
-    assert "typed by hand" not in text and text.startswith("# A page\n\nProse that stays.\n\n") and text.endswith("Tail.\n")
+    assert "typed by hand" not in text and text.startswith("# A page\n\nProse that stays.\n\n")
+    # CPU minutes: 10, 11, 12 for seeds 0, 1, 2
+    assert text.endswith("<!-- analyze: cpu_minutes envs=Hopper-v5 trpo=TRPO -->\n| Env | TRPO |\n|---|---:|\n"
+                         "| Hopper-v5 | 11 ± 1 (3) |\n<!-- /analyze -->\n")  # fmt: skip
     qprop = [expected_curve_mean("qprop", "Hopper-v5", seed) for seed in range(3)]
     ppo = [expected_curve_mean("ppo", "Hopper-v5", seed) for seed in range(3)]  # seed 3 stops early: left out
     pendulum = [expected_curve_mean("qprop", "Pendulum-v1", seed) for seed in range(3)]
