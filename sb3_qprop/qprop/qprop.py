@@ -89,7 +89,7 @@ class QProp(OnPolicyAlgorithm):
         variants choose eta from a sample-wise covariance that depends on the action, so they are not exactly unbiased.
     :param policy_update: ``"trpo"`` (natural gradient step to the KL bound with a line search), ``"adam"``
         (``policy_gradient_steps`` Adam steps) or ``"ppo"`` (PPO's clipped surrogate on A_hat - eta A_bar plus the
-        analytic term, ``n_epochs`` of minibatches, in one loss with V_phi's, at ``learning_rate``)
+        analytic term, ``n_epochs`` of minibatches at ``learning_rate``; V_phi's fit: ``ppo_value_fit``)
     :param target_kl: KL bound of the trust region (paper: 0.01); for ``"adam"`` the steps stop beyond it, for
         ``"ppo"`` the epochs stop beyond 1.5 ``target_kl`` of approximate KL (``None``: no early stop, ``"ppo"`` only;
         SB3's PPO defaults to ``None``, QProp keeps 0.01 for every update: pass ``target_kl=None`` for PPO's default)
@@ -102,8 +102,9 @@ class QProp(OnPolicyAlgorithm):
     :param n_epochs: For ``policy_update="ppo"``: epochs over the batch per iteration
     :param clip_range: For ``policy_update="ppo"``: the clipping parameter of the likelihood ratio; can be a schedule
     :param ent_coef: For ``policy_update="ppo"``: entropy coefficient of the loss
-    :param vf_coef: For ``policy_update="ppo"``: value-function coefficient of the loss
-    :param max_grad_norm: For ``policy_update="ppo"``: the maximum norm of the loss's gradient (actor and V_phi)
+    :param vf_coef: For ``policy_update="ppo"`` with ``ppo_value_fit="combined"``: value-function coefficient of the loss
+    :param max_grad_norm: For ``policy_update="ppo"``: the maximum norm of the loss's gradient (the actor's, and
+        V_phi's with ``ppo_value_fit="combined"``)
     :param ppo_value_fit: For ``policy_update="ppo"``: ``"separate"`` (the default; measured in
         docs/benchmarks/ppo_update.md) leaves V_phi out of PPO's loss and fits it after the policy step, as the other
         updates do (``n_value_updates`` epochs of minibatches, at ``learning_rate``); ``"combined"`` fits it in PPO's
