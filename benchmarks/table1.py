@@ -37,7 +37,7 @@ import os
 import re
 import shlex
 import sys
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -356,8 +356,12 @@ def cost_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -> 
             f"| {env} | {method} | {len(runs)} | {mean_std([row['wall_s'] for row in runs], 0)} | {mean_std(cpu, 0)} "
             f"| {mean_std(rate, 0)} | {mean_std(per_million, 0)} |"
         )
-    machines = analyze.unique([r["machine"] for r in results])
-    described = "; ".join(f"{m.get('cpu_model')}, {m.get('cpu_count')} cores" for m in machines)
+    described = "; ".join(
+        f"{name} ({count} run{'s' if count > 1 else ''})"
+        for name, count in Counter(
+            f"{m.get('cpu_model')}, {m.get('cpu_count')} cores, {m.get('platform')}" for m in (r["machine"] for r in results)
+        ).items()
+    )
     lines += [
         "",
         f"Mean ± std over the seeds; {mujoco_of(results)}; machine: {described}. Each run is one single-threaded process "

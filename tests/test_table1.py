@@ -122,6 +122,8 @@ def test_report(report: Path) -> None:
     assert "**7 of 69 done**, 0 running, 62 pending." in text
     assert "| 1 | qprop_Reacher-v5_s0 | pending |  |  |" in text and "| 2 | trpo_Reacher-v5_s0 | done | 100 | 80 |" in text
     assert "CPU s per 1M steps" in text and "core-hours" in text
+    # The cost's machine line names each machine once, with its count of runs (the 7 runs share one machine).
+    assert "; machine: test, 2 cores, test (7 runs). Each run" in text
     # The aggregate covers Hopper, where QProp, TRPO and PPO all ran; Reacher waits for QProp.
     aggregate = json.loads((report / "table1" / "aggregate.json").read_text())
     assert aggregate["envs"] == ["Hopper-v5"] and set(aggregate["methods"]) == {"qprop", "trpo", "ppo"}
