@@ -372,19 +372,29 @@ PAGE_COLUMNS = {
 PAGE_TABLE = re.compile(r"(?P<open><!-- analyze: (?P<spec>[^\n]*?) -->\n)(?P<body>.*?)(?P<close><!-- /analyze -->)", re.S)
 
 
-def wide_markdown(rows: list[dict[str, Any]], column: str, methods: Sequence[tuple[str, str]], envs: Sequence[str]) -> str:
+def wide_markdown(
+    rows: list[dict[str, Any]],
+    column: str,
+    methods: Sequence[tuple[str, str]],
+    envs: Sequence[str],
+    digits: int = 0,
+    missing: str | None = None,
+) -> str:
     """
     :param column: a key of :data:`PAGE_COLUMNS`
     :param methods: ``(method, label)`` per column of the table, in order
     :param envs: one line per env, in order
+    :param digits: decimals of the means and stds
+    :param missing: the cell of a method with no run on the env; ``None``: ``-``, and a method with no run at all is
+        an error (a misspelt name), else this text, and a method with no run yet is allowed (a grid that fills in)
     :return: a markdown table, one line per env and one column per method: the mean ± std over the seeds of each
-        seed's ``column``, their number in brackets (``-`` where the method has no run on the env)
+        seed's ``column``, their number in brackets
     """
     if column not in PAGE_COLUMNS:
         raise ValueError(f"unknown column {column!r}: expected one of {', '.join(PAGE_COLUMNS)}")
     by_key = {(row["env"], row["method"]): row for row in rows}
     for method, _ in methods:
-        if not any(row["method"] == method for row in rows):
+        if missing is None and not any(row["method"] == method for row in rows):
             raise ValueError(f"no runs of method {method!r}: the runs have {', '.join(unique([r['method'] for r in rows]))}")
     lines = ["| Env | " + " | ".join(label for _, label in methods) + " |", "|---|" + "---:|" * len(methods)]
     for env in envs:
@@ -392,19 +402,20 @@ def wide_markdown(rows: list[dict[str, Any]], column: str, methods: Sequence[tup
         for method, _ in methods:
             row = by_key.get((env, method))
             values = [] if row is None else row[PAGE_COLUMNS[column]]
-            cells.append(f"{mean_std(values, 0)} ({len(values)})" if values else "-")
+            cells.append(f"{mean_std(values, digits)} ({len(values)})" if values else (missing or "-"))
         lines.append(f"| {env} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def fill_page(text: str, rows: list[dict[str, Any]]) -> str:
+def fill_page(text: str, rows: list[dict[str, Any]], missing: str | None = None) -> str:
     """
     Fill the tables that a markdown page marks. Each is asked for by a comment line
-    ``<!-- analyze: COLUMN envs=ENV,ENV METHOD="LABEL" ... -->`` (shell words: COLUMN a key of
-    :data:`PAGE_COLUMNS`, then the envs, one line each, and one column per method, in order) and ends at the line
-    ``<!-- /analyze -->``; what lies between is replaced by :func:`wide_markdown`'s table. The rest of the page is
-    left as it is, so running it twice changes nothing.
+    ``<!-- analyze: COLUMN envs=ENV,ENV [digits=N] METHOD="LABEL" ... -->`` (shell words: COLUMN a key of
+    :data:`PAGE_COLUMNS`, then the envs, one line each, the decimals (default 0), and one column per method, in
+    order) and ends at the line ``<!-- /analyze -->``; what lies between is replaced by :func:`wide_markdown`'s table.
+    The rest of the page is left as it is, so running it twice changes nothing.
 
+    :param missing: the cell of a method without a run on an env (see :func:`wide_markdown`)
     :return: the page with its marked tables filled
     :raise ValueError: for a malformed spec, an unknown column or method
     """
@@ -415,10 +426,13 @@ def fill_page(text: str, rows: list[dict[str, Any]]) -> str:
             raise ValueError(f"page table {match['spec']!r}: expected COLUMN envs=ENV,... METHOD=LABEL ...")
         pairs = [tuple(word.split("=", 1)) for word in words[1:]]
         envs = [value.split(",") for key, value in pairs if key == "envs"]
-        methods = [(key, value) for key, value in pairs if key != "envs"]
+        digits = [value for key, value in pairs if key == "digits"]
+        methods = [(key, value) for key, value in pairs if key not in ("envs", "digits")]
         if len(envs) != 1 or not methods:
             raise ValueError(f"page table {match['spec']!r}: expected one envs=ENV,... and at least one METHOD=LABEL")
-        body = wide_markdown(rows, words[0], methods, envs[0])
+        if len(digits) > 1 or (digits and not digits[0].isdigit()):
+            raise ValueError(f"page table {match['spec']!r}: expected at most one digits=N, N a whole number")
+        body = wide_markdown(rows, words[0], methods, envs[0], int(digits[0]) if digits else 0, missing)
         return match["open"] + body + "\n" + match["close"]
 
     return PAGE_TABLE.sub(table, text)

@@ -18,7 +18,9 @@ refused; default ``docs/benchmarks/table1/runs``) and writes:
   project's TD3 runs at 300k);
 - into ``--out`` (default ``docs/benchmarks/table1/``): ``summary.csv`` (one row per run: ``env, algo, seed,
   timesteps, max_return, final_return, curve_mean, steps_to_threshold, wall_s``), ``aggregate.json``,
-  ``curves.png`` (the seven domains) and ``performance_profiles.png``.
+  ``curves.png`` (the seven domains) and ``performance_profiles.png``;
+- in place, the tables that the README marks (``--page``, see :func:`benchmarks.analyze.fill_page`): its Results
+  section's Table 1 figures, ``pending`` in the cells whose runs have not finished.
 
 The numbers are those of ``benchmarks.analyze`` (:func:`analyze.seed_stats`: max return, final return = the mean of
 the last 3 evaluations, mean of the evaluation curve, steps to threshold; :func:`analyze.aggregate`: IQM and probability of
@@ -789,9 +791,10 @@ def report(
     results_dir: Path | None = None,
     reps: int = analyze.BOOTSTRAP_REPS,
     throughput_records: list[Path] | None = None,
+    pages: list[Path] | None = None,
 ) -> list[Path]:
     """
-    Write the Table 1 report, summary.csv, aggregate.json and the figures.
+    Write the Table 1 report, summary.csv, aggregate.json and the figures, and fill the tables that ``pages`` mark.
 
     :param records: record folders (or results folders) of the runs, merged by :func:`benchmarks.common.load_results`
     :param results_dir: run.py's results folder of the grid here, to tell running runs from pending ones (optional)
@@ -800,6 +803,10 @@ def report(
     :return: the written files
     """
     results, left_out = split_grid_runs([r for r in load_results(records) if r["env"] in DOMAINS])
+    table_rows = [row for row in analyze.summarize(results) if row["env"] in DOMAINS]
+    table_rows.sort(key=lambda row: (DOMAINS.index(row["env"]), method_sort_key(row["method"])))
+    # the pages' tables, before any file is written (a malformed one stops the report); cells not yet run: pending
+    filled = {page: analyze.fill_page(page.read_text(), table_rows, missing="pending") for page in pages or []}
     existing = [path for path in (throughput_records or []) if path.is_dir()]
     other_results = [r for r in load_results(existing) if r["env"] in DOMAINS] if existing else []
     out.mkdir(parents=True, exist_ok=True)
@@ -828,8 +835,6 @@ def report(
         written.append(out / "performance_profiles.png")
     link = os.path.relpath(out, report_path.parent)  # the report's links to the files in ``out``
     runner_commands = analyze.unique([rerunnable(r["runner_command"], analyze.result_root(r)) for r in results])
-    table_rows = [row for row in analyze.summarize(results) if row["env"] in DOMAINS]
-    table_rows.sort(key=lambda row: (DOMAINS.index(row["env"]), method_sort_key(row["method"])))
     sections = [
         "# Table 1: QProp, TRPO and PPO on the seven MuJoCo domains of Gu et al. (2017)",
         "",
@@ -916,7 +921,9 @@ def report(
         ]
     sections += ["## What users pick instead", "", alternatives_markdown(rows, results, report_path.parent), ""]
     report_path.write_text("\n".join(sections))
-    return [report_path, *written]
+    for page, text in filled.items():
+        page.write_text(text)
+    return [report_path, *written, *filled]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -946,6 +953,16 @@ def main(argv: list[str] | None = None) -> int:
         help="record folders of other grids on this machine, for the cost of the runs not yet finished here",
     )
     parser.add_argument(
+        "--page",
+        nargs="*",
+        type=Path,
+        default=[ROOT / "README.md"],
+        metavar="PAGE",
+        help='markdown pages whose tables marked <!-- analyze: COLUMN envs=ENV,... [digits=N] METHOD="LABEL" ... --> '
+        "... <!-- /analyze --> to fill in place from the grid's runs, 'pending' where a cell has none yet (default: "
+        "the README's; none with a bare --page)",
+    )
+    parser.add_argument(
         "--measure-random", action="store_true", help="measure the random policy's scores into OUT/random_scores.json"
     )
     args = parser.parse_args(argv)
@@ -954,7 +971,9 @@ def main(argv: list[str] | None = None) -> int:
         print(args.out / "random_scores.json")
         return 0
     try:
-        written = report(args.records, args.report, args.out, args.results, args.bootstrap_reps, args.throughput_records)
+        written = report(
+            args.records, args.report, args.out, args.results, args.bootstrap_reps, args.throughput_records, args.page
+        )
     except ValueError as error:
         raise SystemExit(str(error)) from error
     for path in written:

@@ -314,7 +314,7 @@ Prose that stays.
 | typed by hand, replaced |
 <!-- /analyze -->
 
-<!-- analyze: max_return envs=Hopper-v5 trpo=TRPO -->
+<!-- analyze: max_return envs=Hopper-v5 digits=1 trpo=TRPO -->
 <!-- /analyze -->
 Tail.
 
@@ -345,10 +345,16 @@ def test_fill_page(results: Path, tmp_path: Path) -> None:
     assert f"| {cell(pendulum)} |" in text
     assert "| Ant-v5 | - | - |" in text  # no runs on the env
     # Max return of TRPO on Hopper: the eval at the budget, 100 + (1.0, 1.1, 1.2) * 1000.
-    table = "| Env | TRPO |\n|---|---:|\n| Hopper-v5 | 1200 ± 100 (3) |\n"
-    assert f"<!-- analyze: max_return envs=Hopper-v5 trpo=TRPO -->\n{table}<!-- /analyze -->\nTail." in text
+    table = "| Env | TRPO |\n|---|---:|\n| Hopper-v5 | 1200.0 ± 100.0 (3) |\n"
+    assert f"<!-- analyze: max_return envs=Hopper-v5 digits=1 trpo=TRPO -->\n{table}<!-- /analyze -->\nTail." in text
     rows = analyze.summarize(common.load_results([results]))
     assert analyze.fill_page(text, rows) == text  # idempotent
+    # A grid that fills in (table1.py's pages): a method without runs yet reads as ``missing``, not an error.
+    growing = "<!-- analyze: max_return envs=Hopper-v5,Ant-v5 trpo=TRPO sac=SAC -->\n<!-- /analyze -->\n"
+    assert analyze.fill_page(growing, rows, missing="pending").splitlines()[3:5] == [
+        "| Hopper-v5 | 1200 ± 100 (3) | pending |",
+        "| Ant-v5 | pending | pending |",
+    ]
 
 
 @pytest.mark.parametrize(
@@ -358,6 +364,7 @@ def test_fill_page(results: Path, tmp_path: Path) -> None:
         ("curve_mean envs=Hopper-v5 sac=SAC", "no runs of method 'sac'"),
         ("curve_mean ppo=PPO", "expected one envs="),
         ("curve_mean envs=Hopper-v5 ppo", "expected COLUMN"),
+        ("curve_mean envs=Hopper-v5 digits=one ppo=PPO", "expected at most one digits=N"),
     ],
 )
 def test_fill_page_errors(results: Path, tmp_path: Path, spec: str, message: str) -> None:

@@ -56,6 +56,14 @@ def write_records(folder: Path, records: list[dict[str, Any]]) -> Path:
     return folder
 
 
+#: A README with a marked table (the real one's form): filled from the grid's runs, pending where none has finished.
+README = """# Results
+
+<!-- analyze: max_return envs=Hopper-v5,Reacher-v5,Ant-v5 digits=1 qprop=QProp trpo=TRPO ppo=PPO -->
+<!-- /analyze -->
+"""
+
+
 @pytest.fixture(scope="module")
 def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The report of the synthetic runs, split over two record folders that share one run, through the command line."""
@@ -68,10 +76,12 @@ def report(tmp_path_factory: pytest.TempPathFactory) -> Path:
     (out / "random_scores.json").write_text(
         json.dumps({"scores": {"Hopper-v5": {"mean": 0.0}, "Reacher-v5": {"mean": -40.0}}})
     )
+    (base / "README.md").write_text(README)
     argv = ["--records", str(first), str(second), "--report", str(base / "docs" / "table1.md"), "--out", str(out)]
     with pytest.MonkeyPatch.context() as patch:
         patch_grid_settings(patch)
-        assert table1.main([*argv, "--results", str(base / "none"), "--bootstrap-reps", "200"]) == 0
+        argv += ["--results", str(base / "none"), "--bootstrap-reps", "200", "--page", str(base / "README.md")]
+        assert table1.main(argv) == 0
     return base / "docs"
 
 
@@ -122,6 +132,10 @@ def test_report(report: Path) -> None:
     assert "**7 of 69 done**, 0 running, 62 pending." in text
     assert "| 1 | qprop_Reacher-v5_s0 | pending |  |  |" in text and "| 2 | trpo_Reacher-v5_s0 | done | 100 | 80 |" in text
     assert "CPU s per 1M steps" in text and "core-hours" in text
+    # The README's marked table: each cell the mean ± std (seeds) of the finished runs, pending where none has finished.
+    readme = (report.parent / "README.md").read_text()
+    assert "| Hopper-v5 | 2750.0 ± 353.6 (2) | 1499.5 ± 706.4 (2) | 900.0 (1) |" in readme
+    assert "| Reacher-v5 | pending | -4.0 (1) | -8.0 (1) |" in readme and "| Ant-v5 | pending | pending | pending |" in readme
     # The cost's machine line names each machine once, with its count of runs (the 7 runs share one machine).
     assert "; machine: test, 2 cores, test (7 runs). Each run" in text
     # The aggregate covers Hopper, where QProp, TRPO and PPO all ran; Reacher waits for QProp.
@@ -161,7 +175,8 @@ def test_merge_refuses_conflicting_duplicates(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"aggregate\.json is not a result\.json of run\.py"):
         load_results([tmp_path / "d"])
     with pytest.raises(SystemExit, match="different results"):
-        table1.main(["--records", str(first), str(tmp_path / "c"), "--report", str(tmp_path / "r.md"), "--out", str(tmp_path)])
+        table1.main(["--records", str(first), str(tmp_path / "c"), "--report", str(tmp_path / "r.md"), "--out", str(tmp_path),
+                     "--page"])  # fmt: skip
 
 
 def test_grid_and_profile() -> None:
@@ -239,7 +254,7 @@ def test_runs_unlike_the_grids_are_left_out(tmp_path: Path) -> None:
     argv = ["--records", str(records), "--report", str(tmp_path / "docs" / "table1.md"), "--out", str(out)]
     with pytest.MonkeyPatch.context() as patch:
         patch_grid_settings(patch)
-        assert table1.main([*argv, "--results", str(tmp_path / "none"), "--bootstrap-reps", "50"]) == 0
+        assert table1.main([*argv, "--results", str(tmp_path / "none"), "--bootstrap-reps", "50", "--page"]) == 0
     with (out / "summary.csv").open() as file:
         names = {(row["algo"], row["env"], row["seed"]) for row in csv.DictReader(file)}
     assert names == {("trpo", "Hopper-v5", "0"), ("ppo", "Hopper-v5", "0"), ("qprop", "Hopper-v5", "0"),
