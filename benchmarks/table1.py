@@ -13,9 +13,10 @@ refused; default ``docs/benchmarks/table1/runs``) and writes:
 - ``docs/benchmarks/table1.md`` (``--report``): the grid and its progress (done, running, pending, in launch order,
   with the measured throughput and the core-hours left), the exact environment, Table 1's layout per domain (max
   average return and steps to the paper's threshold) beside the paper's own figures, the mean of the evaluation curve
-  and the final return (mean ± std and each seed), the cost per run (wall-clock and CPU seconds), the aggregate over
-  the domains (rliable's statistics), and what users pick instead (rl-zoo3's published TD3 and SAC, and this
-  project's TD3 runs at 300k);
+  and the final return (mean ± std and each seed), per domain the share of seed pairs in which each method beats its
+  baseline (QProp against TRPO and PPO, the paper-code line against QProp and TRPO), the cost per run (wall-clock
+  and CPU seconds), the aggregate over the domains (rliable's statistics), and what users pick instead (rl-zoo3's
+  published TD3 and SAC, and this project's TD3 runs at 300k);
 - into ``--out`` (default ``docs/benchmarks/table1/``): ``summary.csv`` (one row per run: ``env, algo, seed,
   timesteps, max_return, final_return, curve_mean, steps_to_threshold, wall_s``), ``aggregate.json``,
   ``curves.png`` (the seven domains) and ``performance_profiles.png``;
@@ -41,6 +42,7 @@ import shlex
 import sys
 from collections import Counter, defaultdict
 from collections.abc import Callable
+from math import comb
 from pathlib import Path
 from typing import Any
 
@@ -341,6 +343,51 @@ def per_seed_markdown(rows: list[dict[str, Any]]) -> str:
             f"| {row['env']} | {row['algo']} | {row['seed']} | {row['max_return']:.1f} | {row['final_return']:.1f} "
             f"| {curve} | {steps} | {episodes} | {row['wall_s']:.0f} | {cpu} |"
         )
+    return "\n".join(lines)
+
+
+#: The per-domain comparisons (method, baseline) of :func:`comparisons_markdown`: QProp against TRPO and PPO, and the
+#: paper's code behaviour against QProp (its bias's gain) and against TRPO (the paper's gain) on its two domains.
+COMPARISONS = [("qprop", "trpo"), ("qprop", "ppo"), ("qprop-paper-code", "qprop"), ("qprop-paper-code", "trpo")]
+#: The per-run numbers those comparisons cover, as (column of :func:`run_rows`, heading).
+COMPARED = [("curve_mean", "Mean of eval curve"), ("final_return", "Final return"), ("max_return", "Max average return")]
+
+
+def pairs_won(values: list[float], baseline: list[float]) -> float:
+    """
+    :return: the share of the pairs (a run of the method, a run of the baseline) in which the method's value is the
+        higher, ties counting half: the probability of improvement on one task (:func:`analyze.probability_of_improvement`)
+    """
+    return analyze.probability_of_improvement(np.array(values)[:, None], np.array(baseline)[:, None])
+
+
+def comparisons_markdown(rows: list[dict[str, Any]]) -> str:
+    """:return: per domain and comparison of :data:`COMPARISONS` with finished runs of both, the share of seed pairs won"""
+    groups = groups_of(rows)
+    headings = " | ".join(heading for _, heading in COMPARED)
+    lines = [f"| Domain | Method | Baseline | Seeds | {headings} |", "|---|---|---|---:|" + "---:|" * len(COMPARED)]
+    for env in LAUNCH_ENVS:
+        for method, baseline in COMPARISONS:
+            ours, theirs = groups.get((env, method), []), groups.get((env, baseline), [])
+            if not ours or not theirs:
+                continue
+            cells = []
+            for column, _ in COMPARED:
+                x = [row[column] for row in ours if row[column] is not None]
+                y = [row[column] for row in theirs if row[column] is not None]
+                cells.append(f"{pairs_won(x, y):.2f}" if x and y else "-")
+            seeds = f"{len(ours)} x {len(theirs)}"
+            lines.append(f"| {env} | {method} | {baseline} | {seeds} | " + " | ".join(cells) + " |")
+    if len(lines) == 2:
+        return "No domain has finished runs of a method and its baseline yet."
+    lines += [
+        "",
+        "Each cell: the share of the pairs (a seed of the method, a seed of the baseline) in which the method scores "
+        "higher, ties counting half (rliable's probability of improvement on one domain). 1.00: every seed of the "
+        "method above every seed of the baseline; 0.00: every one below. With 3 seeds a side (9 pairs), 1.00 or 0.00 "
+        f"arises by chance alone with probability 1/{comb(6, 3)} each where the two do not differ (the 3 runs of the "
+        "method the top 3 of the 6), so one domain's 1.00 is a lead, not a proof; the aggregate below pools the domains.",
+    ]
     return "\n".join(lines)
 
 
@@ -883,6 +930,10 @@ def report(
         "Each seed (the rows of summary.csv, with the training episodes to threshold and the CPU seconds):",
         "",
         per_seed_markdown(rows),
+        "",
+        "## Where each method wins and loses, per domain",
+        "",
+        comparisons_markdown(rows),
         "",
         "## Cost per run",
         "",

@@ -136,6 +136,11 @@ def test_report(report: Path) -> None:
     readme = (report.parent / "README.md").read_text()
     assert "| Hopper-v5 | 2750.0 ± 353.6 (2) | 1499.5 ± 706.4 (2) | 900.0 (1) |" in readme
     assert "| Reacher-v5 | pending | -4.0 (1) | -8.0 (1) |" in readme and "| Ant-v5 | pending | pending | pending |" in readme
+    # Per domain, the share of seed pairs won: QProp's two Hopper seeds above TRPO's and PPO's on the final and the max
+    # return; on the curve mean (QProp 1755, 1875; TRPO 1000, 1999) both above TRPO's seed 0 only. No comparison on
+    # Reacher, where QProp has no run.
+    assert "| Hopper-v5 | qprop | trpo | 2 x 2 | 0.50 | 1.00 | 1.00 |" in text
+    assert "| Hopper-v5 | qprop | ppo | 2 x 1 | 1.00 | 1.00 | 1.00 |" in text and "| Reacher-v5 | qprop |" not in text
     # The cost's machine line names each machine once, with its count of runs (the 7 runs share one machine).
     assert "; machine: test, 2 cores, test (7 runs). Each run" in text
     # The aggregate covers Hopper, where QProp, TRPO and PPO all ran; Reacher waits for QProp.
@@ -177,6 +182,13 @@ def test_merge_refuses_conflicting_duplicates(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="different results"):
         table1.main(["--records", str(first), str(tmp_path / "c"), "--report", str(tmp_path / "r.md"), "--out", str(tmp_path),
                      "--page"])  # fmt: skip
+
+
+def test_pairs_won() -> None:
+    """The share of (method, baseline) seed pairs in which the method is higher, ties half."""
+    assert table1.pairs_won([1.0, 3.0], [2.0, 2.0]) == 0.5
+    assert table1.pairs_won([2.0], [2.0]) == 0.5
+    assert table1.pairs_won([4.0, 5.0, 6.0], [1.0, 2.0, 5.0]) == pytest.approx(7.5 / 9)  # 5 ties 5: 3 + 2.5 + 3
 
 
 def test_grid_and_profile() -> None:
