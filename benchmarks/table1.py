@@ -380,13 +380,15 @@ def comparisons_markdown(rows: list[dict[str, Any]]) -> str:
             lines.append(f"| {env} | {method} | {baseline} | {seeds} | " + " | ".join(cells) + " |")
     if len(lines) == 2:
         return "No domain has finished runs of a method and its baseline yet."
+    n = len(SEEDS)
     lines += [
         "",
         "Each cell: the share of the pairs (a seed of the method, a seed of the baseline) in which the method scores "
         "higher, ties counting half (rliable's probability of improvement on one domain). 1.00: every seed of the "
-        "method above every seed of the baseline; 0.00: every one below. With 3 seeds a side (9 pairs), 1.00 or 0.00 "
-        f"arises by chance alone with probability 1/{comb(6, 3)} each where the two do not differ (the 3 runs of the "
-        "method the top 3 of the 6), so one domain's 1.00 is a lead, not a proof; the aggregate below pools the domains.",
+        f"method above every seed of the baseline; 0.00: every one below. With {n} seeds a side ({n * n} pairs), 1.00 "
+        f"or 0.00 arises by chance alone with probability 1/{comb(2 * n, n)} each where the two do not differ (the {n} "
+        f"runs of the method the top {n} of the {2 * n}), so one domain's 1.00 is a lead, not a proof; the aggregate "
+        "below pools the domains.",
     ]
     return "\n".join(lines)
 
@@ -408,7 +410,8 @@ def cost_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -> 
     described = "; ".join(
         f"{name} ({count} run{'s' if count > 1 else ''})"
         for name, count in Counter(
-            f"{m.get('cpu_model')}, {m.get('cpu_count')} cores, {m.get('platform')}" for m in (r["machine"] for r in results)
+            f"{r['machine'].get('cpu_model')}, {r['machine'].get('cpu_count')} cores, {r['machine'].get('platform')}"
+            for r in results
         ).items()
     )
     lines += [
