@@ -889,11 +889,25 @@ def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
             writer.writerow({key: ("" if row[key] is None else row[key]) for key in fields})
 
 
-def run_diagnostic(result: dict[str, Any], key: str) -> float | None:
-    """:return: the mean over a run's iterations of a ``train_log`` key (run.py's ``TRAIN_LOG_KEYS``), None where the
-    run did not log it"""
-    values = [value for value in (result.get("train_log") or {}).get(key, []) if value is not None]
-    return float(np.mean(values)) if values else None
+def run_diagnostic(result: dict[str, Any], key: str, steps: tuple[float, float] = (0.0, float("inf"))) -> float | None:
+    """
+    :param steps: the iterations counted: those whose ``time/total_timesteps`` lies in ``(low, high]`` (default all)
+    :return: the mean over a run's iterations of a ``train_log`` key (run.py's ``TRAIN_LOG_KEYS``), None where the
+        run did not log it in that window
+    """
+    log = result.get("train_log") or {}
+    values = log.get(key, [])
+    if not values:
+        return None
+    timesteps = log.get("time/total_timesteps", [None] * len(values))
+    low, high = steps
+    everything = steps == (0.0, float("inf"))  # also a log without its timesteps
+    kept = [
+        value
+        for value, step in zip(values, timesteps, strict=True)
+        if value is not None and (everything or (step is not None and low < step <= high))
+    ]
+    return float(np.mean(kept)) if kept else None
 
 
 def diagnostics_markdown(results: list[dict[str, Any]], keys: Sequence[str]) -> str:

@@ -14,9 +14,10 @@ refused; default ``docs/benchmarks/table1/runs``) and writes:
   with the measured throughput and the core-hours left), the exact environment, Table 1's layout per domain (max
   average return and steps to the paper's threshold) beside the paper's own figures, the mean of the evaluation curve
   and the final return (mean ± std and each seed), per domain the share of seed pairs in which each method beats its
-  baseline (QProp against TRPO and PPO, the paper-code line against QProp and TRPO), the cost per run (wall-clock
-  and CPU seconds), the aggregate over the domains (rliable's statistics), and what users pick instead (rl-zoo3's
-  published TD3 and SAC, and this project's TD3 runs at 300k);
+  baseline (QProp against TRPO and PPO, the paper-code line against QProp and TRPO), what QProp's control variate
+  did (corr(A_hat, A_bar), the variance it removed and eta, over each run and at its start and end), the cost per
+  run (wall-clock and CPU seconds), the aggregate over the domains (rliable's statistics), and what users pick
+  instead (rl-zoo3's published TD3 and SAC, and this project's TD3 runs at 300k);
 - into ``--out`` (default ``docs/benchmarks/table1/``): ``summary.csv`` (one row per run: ``env, algo, seed,
   timesteps, max_return, final_return, curve_mean, steps_to_threshold, wall_s``), ``aggregate.json``,
   ``curves.png`` (the seven domains) and ``performance_profiles.png``;
@@ -389,6 +390,63 @@ def comparisons_markdown(rows: list[dict[str, Any]]) -> str:
         f"or 0.00 arises by chance alone with probability 1/{comb(2 * n, n)} each where the two do not differ (the {n} "
         f"runs of the method the top {n} of the {2 * n}), so one domain's 1.00 is a lead, not a proof; the aggregate "
         "below pools the domains.",
+    ]
+    return "\n".join(lines)
+
+
+#: Where in a run :func:`control_variate_markdown` reads the critic's diagnostics: its first and its last 200k steps.
+EARLY_LATE = 200_000
+#: QProp's logged control-variate diagnostics (``train_log`` keys) in that table, as (key, heading, windows): the
+#: windows of the run over which each is averaged, of "all", "early" (the first EARLY_LATE steps), "late" (the last).
+CONTROL_VARIATE = [
+    ("train/corr_adv_taylor", "corr(A_hat, A_bar)", ("all", "early", "late")),
+    ("train/cv_variance_ratio", "Var(A_hat - eta A_bar) / Var(A_hat)", ("all", "late")),
+    ("train/eta_optimal_mean", "mean eta", ("all",)),
+    ("train/eta_active_fraction", "share of samples with eta != 0", ("all",)),
+]
+
+
+def control_variate_markdown(results: list[dict[str, Any]]) -> str:
+    """
+    :return: per domain and QProp line, what the critic's control variate did over each run (Eq. 11's terms, as
+        ``QProp._log_iteration`` logs them): each run's mean over its iterations in a window, then mean ± std over
+        the seeds
+    """
+    windows = {"all": (0.0, float("inf")), "early": (0.0, float(EARLY_LATE)), "late": (STEPS - EARLY_LATE, float("inf"))}
+    names = {"all": "run", "early": f"first {EARLY_LATE // 1000}k", "late": f"last {EARLY_LATE // 1000}k"}
+    columns = [
+        (key, f"{heading}, {names[window]}", windows[window]) for key, heading, spans in CONTROL_VARIATE for window in spans
+    ]
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for result in results:
+        if method_of(result).startswith("qprop"):
+            groups[(result["env"], method_of(result))].append(result)
+    lines = [
+        "| Domain | Line | Seeds | " + " | ".join(heading for _, heading, _ in columns) + " |",
+        "|---|---|---:|" + "---:|" * len(columns),
+    ]
+    for env in LAUNCH_ENVS:
+        for method in ordered_methods({method for domain, method in groups if domain == env}):
+            runs = groups[(env, method)]
+            cells = []
+            for key, _, span in columns:
+                values = [v for v in (analyze.run_diagnostic(run, key, span) for run in runs) if v is not None]
+                cells.append(mean_std(values, digits=3))
+            lines.append(f"| {env} | {method} | {len(runs)} | " + " | ".join(cells) + " |")
+    if len(lines) == 2:
+        return "No QProp run has finished yet."
+    lines += [
+        "",
+        "Per run the mean over its policy iterations of the logged value in the window, then mean ± std over the "
+        'seeds ("-" where a line does not log it: the conservative eta of qprop-paper-code has no optimal eta). '
+        "corr(A_hat, A_bar): the batch's correlation between the GAE advantage and the critic's Taylor term; "
+        "Var(A_hat - eta A_bar) / Var(A_hat): the share of the advantage's variance left after the control variate "
+        "(Eq. 11), below 1 where it removes variance, above 1 where it adds some; mean eta: the cross-fitted "
+        "optimal eta of the YAML's `eta_mode: optimal` (DESIGN.md; each fold's eta estimated on the other folds and "
+        "clipped to [0, 1]), averaged over the folds; share of samples with eta != 0: of the batch, those whose "
+        "fold's eta is above 0. A ratio near 1 with eta well above 0 means that the critic's term is in the "
+        "estimator but removes no variance from it: its mean is the policy gradient, as without the critic, and "
+        "its noise is no smaller.",
     ]
     return "\n".join(lines)
 
@@ -937,6 +995,10 @@ def report(
         "## Where each method wins and loses, per domain",
         "",
         comparisons_markdown(rows),
+        "",
+        "## What QProp's control variate did",
+        "",
+        control_variate_markdown(results),
         "",
         "## Cost per run",
         "",

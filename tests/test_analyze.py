@@ -289,6 +289,11 @@ def test_diagnostics_table() -> None:
     runs.append(make_result("trpo", "Hopper-v5", 0))  # no train_log at all
     assert analyze.run_diagnostic(runs[1], "train/corr_adv_taylor") == pytest.approx(0.3)
     assert analyze.run_diagnostic(runs[2], "train/corr_adv_taylor") is None
+    runs[0]["train_log"]["time/total_timesteps"] = [100, 200]
+    assert analyze.run_diagnostic(runs[0], "train/corr_adv_taylor", (100, 200)) == pytest.approx(0.3)  # (low, high]
+    assert analyze.run_diagnostic(runs[0], "train/corr_adv_taylor", (0, 150)) == pytest.approx(0.1)
+    assert analyze.run_diagnostic(runs[0], "train/corr_adv_taylor", (200, 300)) is None
+    assert analyze.run_diagnostic(runs[1], "train/corr_adv_taylor", (0, 150)) is None  # no timesteps: no window
     table = analyze.diagnostics_markdown(runs, ["train/corr_adv_taylor", "train/clip_fraction"])
     rows = {line.split("|")[2].strip(): line for line in table.splitlines() if line.startswith("| Hopper-v5")}
     assert rows.keys() == {"qprop", "trpo"}

@@ -118,7 +118,13 @@ def test_summary_csv(report: Path) -> None:
 
 def test_report(report: Path) -> None:
     text = (report / "table1.md").read_text()
-    for heading in ("## Plan and progress", "## The exact environment", "## Table 1, per domain", "## Cost per run"):
+    for heading in (
+        "## Plan and progress",
+        "## The exact environment",
+        "## Table 1, per domain",
+        "## Cost per run",
+        "## What QProp's control variate did",
+    ):
         assert heading in text
     assert "## Aggregate over the domains (rliable statistics)" in text and "## What users pick instead" in text
     # Table 1's layout: ours (mean ± std over seeds; the threshold with steps and episodes) beside the paper's.
@@ -189,6 +195,35 @@ def test_pairs_won() -> None:
     assert table1.pairs_won([1.0, 3.0], [2.0, 2.0]) == 0.5
     assert table1.pairs_won([2.0], [2.0]) == 0.5
     assert table1.pairs_won([4.0, 5.0, 6.0], [1.0, 2.0, 5.0]) == pytest.approx(7.5 / 9)  # 5 ties 5: 3 + 2.5 + 3
+
+
+def test_control_variate_table(monkeypatch: pytest.MonkeyPatch) -> None:
+    """QProp's control-variate diagnostics per domain and line: each run's mean in its window, then over the seeds."""
+    monkeypatch.setattr(table1, "STEPS", 1000)
+    monkeypatch.setattr(table1, "EARLY_LATE", 200)
+    runs = []
+    for seed, corr in enumerate([[0.4, 0.2, 0.0, 0.1, 0.1], [0.6, 0.4, 0.0, 0.3, None]]):
+        run = make_record("qprop", "Hopper-v5", seed)
+        run["train_log"] = {
+            "time/total_timesteps": [100, 200, 500, 900, 1000],
+            "train/corr_adv_taylor": corr,
+            "train/cv_variance_ratio": [1.0, 0.9, 1.0, 1.0, 0.8],
+        }
+        runs.append(run)
+    runs.append(make_record("trpo", "Hopper-v5", 0))  # not a QProp line: no row
+    table = table1.control_variate_markdown(runs)
+    rows = [line for line in table.splitlines() if line.startswith("| Hopper-v5")]
+    assert len(rows) == 1 and rows[0].startswith("| Hopper-v5 | qprop | 2 |")
+    cells = [cell.strip() for cell in rows[0].split("|")[4:-1]]
+    # corr over the run: 0.16 and 0.325; first 200 steps: 0.3, 0.5; last 200 (after step 800): 0.1, 0.3 (None skipped)
+    assert cells[:3] == [
+        f"{np.mean([0.16, 0.325]):.3f} ± {np.std([0.16, 0.325], ddof=1):.3f}",
+        "0.400 ± 0.141",
+        "0.200 ± 0.141",
+    ]
+    assert cells[3:5] == ["0.940 ± 0.000", "0.900 ± 0.000"]  # the variance ratio over the run and at its end
+    assert cells[5:] == ["-", "-"]  # eta not logged
+    assert table1.control_variate_markdown(runs[2:]) == "No QProp run has finished yet."
 
 
 def test_grid_and_profile() -> None:
