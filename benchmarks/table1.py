@@ -645,6 +645,47 @@ def alternatives_markdown(rows: list[dict[str, Any]], results: list[dict[str, An
     return "\n".join(lines)
 
 
+#: The baselines' YAMLs: each entry's comment names the rl-zoo3 key it was copied from, and whether that was tuned.
+BASELINE_YAMLS = {"trpo": ROOT / "hyperparams" / "trpo.yml", "ppo": ROOT / "hyperparams" / "ppo.yml"}
+
+
+def entry_comment(text: str, env: str) -> str | None:
+    """:return: the comment lines directly above ``env``'s top-level key in a YAML file's text, joined ("" where it has
+    none), or None where the file has no entry for ``env``"""
+    lines = text.splitlines()
+    for index, line in enumerate(lines):
+        if line.startswith(f"{env}:"):
+            start = index
+            while start > 0 and lines[start - 1].startswith("#"):
+                start -= 1
+            return " ".join(comment.lstrip("#").strip() for comment in lines[start:index])
+    return None
+
+
+def settings_markdown(yamls: dict[str, Path] = BASELINE_YAMLS) -> str:
+    """:return: per domain, where each baseline's settings come from, as its YAML entry's comment says"""
+    texts = {algo: path.read_text() for algo, path in yamls.items()}
+    lines = ["| Domain | " + " | ".join(f"{algo}: hyperparams/{path.name}" for algo, path in yamls.items()) + " |"]
+    lines.append("|---|" + "---|" * len(yamls))
+    for env in LAUNCH_ENVS:
+        cells = []
+        for algo in yamls:
+            comment = entry_comment(texts[algo], env)
+            cells.append("no entry: rl-zoo3's own" if comment is None else comment or "(no comment)")
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    return "\n".join(
+        [
+            "Each method runs its YAML's entry for the domain (`python -m sb3_qprop.zoo train --algo <algo> --env "
+            "<env>`, the budget set by `-n`). TRPO's and PPO's entries are rl-zoo3 2.9.2's, copied unchanged from its "
+            "v4 (or v2) keys, which rl-zoo3 does not apply to v5 ids; where rl-zoo3 has no tuned entry, the baseline "
+            "runs untuned, and a loss of it there says less. QProp's entries (hyperparams/qprop.yml) carry the keys "
+            "they share with TRPO's entry, gamma included. Each entry's provenance, as its comment in the file says:",
+            "",
+            *lines,
+        ]
+    )
+
+
 def constraints_markdown(results: list[dict[str, Any]], path: Path = CONSTRAINTS) -> str:
     """:return: the constraints file, its install command, and whether the runs' versions match its pins"""
     text = path.read_text()
@@ -968,6 +1009,10 @@ def report(
         constraints_markdown(results),
         "",
         sources_markdown(results),
+        "",
+        "## Settings",
+        "",
+        settings_markdown(),
         "",
         "Runner commands of the recorded runs (from the repository root):",
         "",

@@ -22,6 +22,7 @@ Pendulum-v1:
   sde_sample_freq: 4
 
 # === MuJoCo ===
+
 # Copied from Ant-v4 (rl-zoo3's MuJoCo defaults; its tuned Ant-v4 entry is commented out there)
 Ant-v5: &mujoco-defaults
   normalize: true

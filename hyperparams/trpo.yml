@@ -19,6 +19,7 @@ Pendulum-v1:
   sde_sample_freq: 4
 
 # === MuJoCo ===
+
 # Copied from Ant-v4 (tuned): rl-zoo3's PyBullet defaults (HalfCheetahBulletEnv-v0) with a 1e6 budget
 Ant-v5: &mujoco-defaults
   normalize: true
@@ -48,7 +49,7 @@ Hopper-v5:
 Walker2d-v5:
   <<: *mujoco-defaults
 
-# Copied from Humanoid-v4
+# Copied from Humanoid-v4 (not marked tuned there: its MuJoCo defaults, Ant-v4's, with a 2e6 budget)
 Humanoid-v5:
   <<: *mujoco-defaults
   n_timesteps: !!float 2e6

@@ -124,6 +124,7 @@ def test_report(report: Path) -> None:
         "## Table 1, per domain",
         "## Cost per run",
         "## What QProp's control variate did",
+        "## Settings",
     ):
         assert heading in text
     assert "## Aggregate over the domains (rliable statistics)" in text and "## What users pick instead" in text
@@ -224,6 +225,22 @@ def test_control_variate_table(monkeypatch: pytest.MonkeyPatch) -> None:
     assert cells[3:5] == ["0.940 ± 0.000", "0.900 ± 0.000"]  # the variance ratio over the run and at its end
     assert cells[5:] == ["-", "-"]  # eta not logged
     assert table1.control_variate_markdown(runs[2:]) == "No QProp run has finished yet."
+
+
+def test_settings_provenance(tmp_path: Path) -> None:
+    """Each baseline entry's provenance is the comment block directly above its key, not a section header before it."""
+    text = "# header\n\n# === MuJoCo ===\n\n# Copied from Ant-v4\n# (tuned)\nAnt-v5: &d\n  a: 1\nHopper-v5:\n  <<: *d\n"
+    assert table1.entry_comment(text, "Ant-v5") == "Copied from Ant-v4 (tuned)"
+    assert table1.entry_comment(text, "Hopper-v5") == ""
+    assert table1.entry_comment(text, "Swimmer-v5") is None
+    (tmp_path / "ppo.yml").write_text(text)
+    table = table1.settings_markdown({"ppo": tmp_path / "ppo.yml"})
+    assert "| Ant-v5 | Copied from Ant-v4 (tuned) |" in table and "| Hopper-v5 | (no comment) |" in table
+    assert "| Swimmer-v5 | no entry: rl-zoo3's own |" in table
+    # The shipped YAMLs: every domain has an entry with its provenance; PPO's Ant entry is rl-zoo3's untuned defaults.
+    shipped = table1.settings_markdown()
+    assert "(no comment)" not in shipped and "no entry" not in shipped
+    assert "| Ant-v5 | Copied from Ant-v4 (tuned)" in shipped and "rl-zoo3's MuJoCo defaults; its tuned Ant-v4" in shipped
 
 
 def test_grid_and_profile() -> None:
