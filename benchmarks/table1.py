@@ -11,7 +11,8 @@ reads the record folders (``--records``, several merged: each run once, a run wi
 refused; default ``docs/benchmarks/table1/runs``) and writes:
 
 - ``docs/benchmarks/table1.md`` (``--report``): the grid and its progress (done, running, pending, in launch order,
-  with the measured throughput and the core-hours left), the exact environment, Table 1's layout per domain (max
+  with the measured throughput and the core-hours left), the exact environment, the baselines' settings (each YAML
+  entry's provenance, tuned or not, from its comment), Table 1's layout per domain (max
   average return and steps to the paper's threshold) beside the paper's own figures, the mean of the evaluation curve
   and the final return (mean ± std and each seed), per domain the share of seed pairs in which each method beats its
   baseline (QProp against TRPO and PPO, the paper-code line against QProp and TRPO), what QProp's control variate
