@@ -420,8 +420,9 @@ def control_variate_markdown(results: list[dict[str, Any]]) -> str:
     ]
     groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for result in results:
-        if method_of(result).startswith("qprop"):
-            groups[(result["env"], method_of(result))].append(result)
+        method = method_of(result)
+        if method.startswith("qprop"):
+            groups[(result["env"], method)].append(result)
     lines = [
         "| Domain | Line | Seeds | " + " | ".join(heading for _, heading, _ in columns) + " |",
         "|---|---|---:|" + "---:|" * len(columns),
@@ -1011,15 +1012,15 @@ def report(
         "",
         sources_markdown(results),
         "",
-        "## Settings",
-        "",
-        settings_markdown(),
-        "",
         "Runner commands of the recorded runs (from the repository root):",
         "",
         "```bash",
         *runner_commands,
         "```",
+        "",
+        "## Settings",
+        "",
+        settings_markdown(),
         "",
         "## Table 1, per domain",
         "",
