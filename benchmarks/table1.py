@@ -120,6 +120,25 @@ ZOO_BENCHMARK = {
     ("sac", "Humanoid-v3"): (6232.287, 279.885, "2M", 149460, 150),
     ("sac", "Swimmer-v3"): (345.568, 3.084, "1M", 150000, 150),
     ("sac", "Walker2d-v3"): (3863.203, 254.347, "1M", 149309, 150),
+    ("trpo", "Ant-v3"): (4982.301, 663.761, "1M", 149909, 153),
+    ("trpo", "HalfCheetah-v3"): (1785.476, 68.672, "1M", 150000, 150),
+    ("trpo", "Hopper-v3"): (3618.386, 356.768, "1M", 149575, 152),
+    ("trpo", "Swimmer-v3"): (365.663, 2.087, "1M", 150000, 150),
+    ("trpo", "Walker2d-v3"): (4933.148, 1452.538, "1M", 149054, 163),
+    ("ppo", "Ant-v3"): (1327.158, 451.577, "1M", 149572, 175),
+    ("ppo", "HalfCheetah-v3"): (5819.099, 663.530, "1M", 150000, 150),
+    ("ppo", "Hopper-v3"): (2410.435, 10.026, "1M", 150000, 150),
+    ("ppo", "Swimmer-v3"): (281.561, 9.671, "1M", 150000, 150),
+    ("ppo", "Walker2d-v3"): (3478.798, 821.708, "1M", 149343, 171),
+}
+#: The commits of DLR-RM/rl-baselines3-zoo that added its TRPO and PPO MuJoCo rows to benchmark.md; the agents were
+#: trained with the entries of hyperparams/<algo>.yml at that commit (``git log -S "ppo  |Hopper-v3" -- benchmark.md``).
+ZOO_BASELINE_COMMITS = {"trpo": ("e4f0dfa", "2021-12-29"), "ppo": ("8e2b0c0", "2021-11-16")}
+#: Where those entries (v3 keys) differ from the v4 keys our baselines' YAMLs copy (every other row: the same values;
+#: compared key by key, with net_arch's old list form ``[dict(pi=..., vf=...)]`` the same networks as the dict form).
+ZOO_BASELINE_DIFFERS = {
+    ("ppo", "Swimmer-v5"): "its agent ran PPO's MuJoCo defaults with gamma 0.9999: rl-zoo3 tuned PPO's Swimmer entry "
+    "later (5fe9a5d, 2023-01-02), and that tuned entry is ours",
 }
 
 #: This project's TD3 reference runs (seed 0, 300k steps, v5): analyze.py's summary and table of them.
@@ -593,6 +612,13 @@ def plot_curves(results: list[dict[str, Any]], path: Path) -> None:
     fig.savefig(path, dpi=100)
 
 
+def final_max_cell(runs: list[dict[str, Any]]) -> str:
+    """:return: the runs' final return (their max average return), each mean ± std over the seeds; pending if none"""
+    if not runs:
+        return "pending"
+    return f"{mean_std([row['final_return'] for row in runs])} ({mean_std([row['max_return'] for row in runs])})"
+
+
 def alternatives_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]], base: Path) -> str:
     """
     :param base: the report's folder (its links are relative to it)
@@ -614,11 +640,7 @@ def alternatives_markdown(rows: list[dict[str, Any]], results: list[dict[str, An
     ]
     for env in DOMAINS:
         name = env.split("-v")[0]
-        cells = []
-        for method in ours:
-            runs = groups.get((env, method), [])
-            finals = mean_std([row["final_return"] for row in runs])
-            cells.append(f"{finals} ({mean_std([row['max_return'] for row in runs])})" if runs else "pending")
+        cells = [final_max_cell(groups.get((env, method), [])) for method in ours]
         for algo in ("td3", "sac"):
             found = ZOO_BENCHMARK.get((algo, f"{name}-v3"))
             cells.append(f"{found[0]:.1f} ± {found[1]:.1f} ({name}-v3, {found[2]})" if found else "-")
@@ -644,6 +666,51 @@ def alternatives_markdown(rows: list[dict[str, Any]], results: list[dict[str, An
         + f", from [td3_reference/summary.csv]({os.path.relpath(summary_path, base)}) (see "
         f"[td3_reference.md]({os.path.relpath(DOCS / 'td3_reference.md', base)})); not run for this report.",
     ]
+    return "\n".join(lines)
+
+
+def zoo_baselines_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -> str:
+    """
+    :return: our TRPO and PPO runs beside rl-zoo3's published agents of the same algorithm and settings: whether our
+        baselines reach what rl-zoo3 reports for them
+    """
+    groups = groups_of(rows)
+    baselines = list(ZOO_BASELINE_COMMITS)
+    lines = [
+        "| Domain | " + " | ".join(f"ours: {m}, final (max) | rl-zoo3 {m.upper()} (theirs)" for m in baselines) + " |",
+        "|---|" + "---:|" * (2 * len(baselines)),
+    ]
+    differs = []
+    for env in DOMAINS:
+        name = env.split("-v")[0]
+        cells = []
+        for method in baselines:
+            cells.append(final_max_cell(groups.get((env, method), [])))
+            found = ZOO_BENCHMARK.get((method, f"{name}-v3"))
+            mark = ""
+            if found and (method, env) in ZOO_BASELINE_DIFFERS:
+                differs.append(f"{method.upper()} on {name}: {ZOO_BASELINE_DIFFERS[(method, env)]}")
+                mark = f" [{len(differs)}]"
+            cells.append(f"{found[0]:.1f} ± {found[1]:.1f}{mark}" if found else "-")
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    commits = ", ".join(f"{m.upper()}'s in {c} ({d})" for m, (c, d) in ZOO_BASELINE_COMMITS.items())
+    lines += [
+        "",
+        f"Ours: v5 tasks, {mujoco_of(results)}, final return (mean of the last 3 evaluations) and max average return, "
+        "mean ± std over seeds, as in Table 1. rl-zoo3's (theirs): from "
+        + ZOO_SOURCE
+        + ": one trained agent per row (1M steps, one seed), evaluated after training for about 150,000 steps, "
+        "deterministic; mean ± std over those evaluation episodes, not over seeds, so a lucky or unlucky seed is "
+        f"not visible in it. Their rows were added with {commits}, and their agents were trained with the entries "
+        "of rl-zoo3's YAMLs at those commits: the v3 keys hold the values of the v4 keys that our trpo.yml and "
+        "ppo.yml copy, compared key by key"
+        + (", except where marked." if differs else ".")
+        + " Their tasks are the v3 versions (mujoco-py), ours v5, whose rewards and observations differ from v3's in "
+        "details (Gymnasium's version history of each task lists them); neither Reacher (only ReacherBulletEnv) "
+        "nor Humanoid has a row for TRPO or PPO. "
+        "A cell of ours well below theirs says that the baseline, as run here, is weaker than rl-zoo3 found it.",
+    ]
+    lines += ["", *(f"[{i}] {text}." for i, text in enumerate(differs, 1))] if differs else []
     return "\n".join(lines)
 
 
@@ -1021,6 +1088,10 @@ def report(
         "## Settings",
         "",
         settings_markdown(),
+        "",
+        "### Our baselines beside rl-zoo3's published agents",
+        "",
+        zoo_baselines_markdown(rows, results),
         "",
         "## Table 1, per domain",
         "",

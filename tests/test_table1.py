@@ -243,6 +243,24 @@ def test_settings_provenance(tmp_path: Path) -> None:
     assert "| Ant-v5 | Copied from Ant-v4 (tuned)" in shipped and "rl-zoo3's MuJoCo defaults; its tuned Ant-v4" in shipped
 
 
+def test_zoo_baselines_table() -> None:
+    """Our TRPO and PPO beside rl-zoo3's published agents: seed means against the row of benchmark.md, marks where differ."""
+    rows = [
+        {"env": "Hopper-v5", "algo": "ppo", "seed": seed, "final_return": final, "max_return": best}
+        for seed, (final, best) in enumerate([(600.0, 1000.0), (700.0, 1100.0)])
+    ]
+    rows.append({"env": "Swimmer-v5", "algo": "ppo", "seed": 0, "final_return": 300.0, "max_return": 320.0})
+    table = table1.zoo_baselines_markdown(rows, [])
+    lines = {line.split(" | ")[0]: [cell.strip() for cell in line.split("|")[2:-1]] for line in table.splitlines()}
+    assert lines["| Hopper-v5"] == ["pending", "3618.4 ± 356.8", "650.0 ± 70.7 (1050.0 ± 70.7)", "2410.4 ± 10.0"]
+    assert lines["| Swimmer-v5"] == ["pending", "365.7 ± 2.1", "300.0 (320.0)", "281.6 ± 9.7 [1]"]
+    assert lines["| Reacher-v5"] == ["pending", "-", "pending", "-"]  # benchmark.md has no MuJoCo Reacher row
+    assert "[1] PPO on Swimmer: its agent ran PPO's MuJoCo defaults" in table
+    # every row the table cites is one of benchmark.md's, on a domain of the grid
+    for algo, env in table1.ZOO_BENCHMARK:
+        assert env.replace("-v3", "-v5") in table1.DOMAINS and algo in ("td3", "sac", *table1.ZOO_BASELINE_COMMITS)
+
+
 def test_grid_and_profile() -> None:
     names = table1.grid_names()
     assert len(names) == len(set(names)) == 69
