@@ -134,12 +134,32 @@ ZOO_BENCHMARK = {
 #: The commits of DLR-RM/rl-baselines3-zoo that added its TRPO and PPO MuJoCo rows to benchmark.md; the agents were
 #: trained with the entries of hyperparams/<algo>.yml at that commit (``git log -S "ppo  |Hopper-v3" -- benchmark.md``).
 ZOO_BASELINE_COMMITS = {"trpo": ("e4f0dfa", "2021-12-29"), "ppo": ("8e2b0c0", "2021-11-16")}
-#: Where those entries (v3 keys) differ from the v4 keys our baselines' YAMLs copy (every other row: the same values;
-#: compared key by key, with net_arch's old list form ``[dict(pi=..., vf=...)]`` the same networks as the dict form).
-ZOO_BASELINE_DIFFERS = {
+#: Notes on those rows: where their entries (v3 keys) differ from the v4 keys our baselines' YAMLs copy (every other
+#: row: the same values, compared key by key, net_arch's old list form ``[dict(pi=..., vf=...)]`` the same networks as
+#: the dict form), and what is known of a row's spread over seeds.
+ZOO_BASELINE_NOTES = {
     ("ppo", "Swimmer-v5"): "its agent ran PPO's MuJoCo defaults with gamma 0.9999: rl-zoo3 tuned PPO's Swimmer entry "
     "later (5fe9a5d, 2023-01-02), and that tuned entry is ours",
+    ("ppo", "Hopper-v5"): "the row is one seed of this entry; in rl-zoo3's issue #376 (open since 2023-04-30: "
+    "https://github.com/DLR-RM/rl-baselines3-zoo/issues/376), five seeds of the same entry on Hopper-v3 rise to about "
+    "1000, fall under 100 and come back, again and again",
 }
+#: The window of env steps over which :func:`episode_length_range` averages a run's training episodes.
+LENGTH_WINDOW = 100_000
+
+
+def episode_length_range(result: dict[str, Any], window: int = LENGTH_WINDOW) -> tuple[float, float] | None:
+    """
+    :return: the lowest and highest mean length of the run's training episodes in windows of ``window`` env steps
+        (by the step each episode ended at), None where it recorded no episodes or not their lengths
+    """
+    episodes = result.get("train_episodes") or {}
+    ends, lengths = np.array(episodes.get("timesteps", [])), np.array(episodes.get("lengths", []))
+    if not len(ends) or len(lengths) != len(ends):
+        return None
+    means = [lengths[(ends // window) == k].mean() for k in np.unique(ends // window)]
+    return float(min(means)), float(max(means))
+
 
 #: This project's TD3 reference runs (seed 0, 300k steps, v5): analyze.py's summary and table of them.
 TD3_REFERENCE = DOCS / "td3_reference"
@@ -680,7 +700,7 @@ def zoo_baselines_markdown(rows: list[dict[str, Any]], results: list[dict[str, A
         "| Domain | " + " | ".join(f"ours: {m}, final (max) | rl-zoo3 {m.upper()} (theirs)" for m in baselines) + " |",
         "|---|" + "---:|" * (2 * len(baselines)),
     ]
-    differs = []
+    notes = []
     for env in DOMAINS:
         name = env.split("-v")[0]
         cells = []
@@ -688,9 +708,21 @@ def zoo_baselines_markdown(rows: list[dict[str, Any]], results: list[dict[str, A
             cells.append(final_max_cell(groups.get((env, method), [])))
             found = ZOO_BENCHMARK.get((method, f"{name}-v3"))
             mark = ""
-            if found and (method, env) in ZOO_BASELINE_DIFFERS:
-                differs.append(f"{method.upper()} on {name}: {ZOO_BASELINE_DIFFERS[(method, env)]}")
-                mark = f" [{len(differs)}]"
+            if found and (method, env) in ZOO_BASELINE_NOTES:
+                ranges = [
+                    f"seed {r['seed']} from {span[0]:.0f} to {span[1]:.0f}"
+                    for r in sorted(results, key=lambda r: r["seed"])
+                    if r["env"] == env and method_of(r) == method and (span := episode_length_range(r)) and span[0] < span[1]
+                ]
+                ours = (
+                    f" (ours: the mean length of the training episodes per {LENGTH_WINDOW // 1000}k steps ranged, "
+                    + ", ".join(ranges)
+                    + ")"
+                    if ranges
+                    else ""
+                )
+                notes.append(f"{method.upper()} on {name}: {ZOO_BASELINE_NOTES[(method, env)]}{ours}")
+                mark = f" [{len(notes)}]"
             cells.append(f"{found[0]:.1f} ± {found[1]:.1f}{mark}" if found else "-")
         lines.append(f"| {env} | " + " | ".join(cells) + " |")
     commits = ", ".join(f"{m.upper()}'s in {c} ({d})" for m, (c, d) in ZOO_BASELINE_COMMITS.items())
@@ -704,13 +736,13 @@ def zoo_baselines_markdown(rows: list[dict[str, Any]], results: list[dict[str, A
         f"not visible in it. Their rows were added with {commits}, and their agents were trained with the entries "
         "of rl-zoo3's YAMLs at those commits: the v3 keys hold the values of the v4 keys that our trpo.yml and "
         "ppo.yml copy, compared key by key"
-        + (", except where marked." if differs else ".")
+        + (", except where a note says otherwise." if notes else ".")
         + " Their tasks are the v3 versions (mujoco-py), ours v5, whose rewards and observations differ from v3's in "
         "details (Gymnasium's version history of each task lists them); neither Reacher (only ReacherBulletEnv) "
         "nor Humanoid has a row for TRPO or PPO. "
         "A cell of ours well below theirs says that the baseline, as run here, is weaker than rl-zoo3 found it.",
     ]
-    lines += ["", *(f"[{i}] {text}." for i, text in enumerate(differs, 1))] if differs else []
+    lines += ["", *(f"[{i}] {text}." for i, text in enumerate(notes, 1))] if notes else []
     return "\n".join(lines)
 
 

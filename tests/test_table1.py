@@ -250,12 +250,20 @@ def test_zoo_baselines_table() -> None:
         for seed, (final, best) in enumerate([(600.0, 1000.0), (700.0, 1100.0)])
     ]
     rows.append({"env": "Swimmer-v5", "algo": "ppo", "seed": 0, "final_return": 300.0, "max_return": 320.0})
-    table = table1.zoo_baselines_markdown(rows, [])
+    # the training episodes of one Hopper run: mean length 10 in its first 100k steps, 1000 in its second
+    run = make_record("ppo", "Hopper-v5", 0, curve=[])
+    run["train_episodes"] = {"timesteps": [5_000, 6_000, 150_000], "lengths": [5, 15, 1000]}
+    swimmer = make_record("ppo", "Swimmer-v5", 0, curve=[])  # episodes of one length: nothing to say
+    swimmer["train_episodes"] = {"timesteps": [1000, 150_000], "lengths": [1000, 1000]}
+    assert table1.episode_length_range(run) == (10.0, 1000.0) and table1.episode_length_range({}) is None
+    table = table1.zoo_baselines_markdown(rows, [run, swimmer])
     lines = {line.split(" | ")[0]: [cell.strip() for cell in line.split("|")[2:-1]] for line in table.splitlines()}
-    assert lines["| Hopper-v5"] == ["pending", "3618.4 ± 356.8", "650.0 ± 70.7 (1050.0 ± 70.7)", "2410.4 ± 10.0"]
-    assert lines["| Swimmer-v5"] == ["pending", "365.7 ± 2.1", "300.0 (320.0)", "281.6 ± 9.7 [1]"]
+    assert lines["| Hopper-v5"] == ["pending", "3618.4 ± 356.8", "650.0 ± 70.7 (1050.0 ± 70.7)", "2410.4 ± 10.0 [1]"]
+    assert lines["| Swimmer-v5"] == ["pending", "365.7 ± 2.1", "300.0 (320.0)", "281.6 ± 9.7 [2]"]
     assert lines["| Reacher-v5"] == ["pending", "-", "pending", "-"]  # benchmark.md has no MuJoCo Reacher row
-    assert "[1] PPO on Swimmer: its agent ran PPO's MuJoCo defaults" in table
+    assert "[1] PPO on Hopper: the row is one seed" in table  # the notes in the order of the table
+    assert "100k steps ranged, seed 0 from 10 to 1000)." in table and table.count("ranged") == 1
+    assert "[2] PPO on Swimmer: its agent ran PPO's MuJoCo defaults" in table
     # every row the table cites is one of benchmark.md's, on a domain of the grid
     for algo, env in table1.ZOO_BENCHMARK:
         assert env.replace("-v3", "-v5") in table1.DOMAINS and algo in ("td3", "sac", *table1.ZOO_BASELINE_COMMITS)
