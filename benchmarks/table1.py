@@ -151,11 +151,16 @@ LENGTH_WINDOW = 100_000
 def episode_length_range(result: dict[str, Any], window: int = LENGTH_WINDOW) -> tuple[float, float] | None:
     """
     :return: the lowest and highest mean length of the run's training episodes in windows of ``window`` env steps
-        (by the step each episode ended at), None where it recorded no episodes or not their lengths
+        (by the step each episode ended at; the episodes that end past the run's budget left out), None where it
+        recorded no episodes or not their lengths
     """
     episodes = result.get("train_episodes") or {}
     ends, lengths = np.array(episodes.get("timesteps", [])), np.array(episodes.get("lengths", []))
     if not len(ends) or len(lengths) != len(ends):
+        return None
+    within = ends <= result.get("steps", STEPS)
+    ends, lengths = ends[within], lengths[within]
+    if not len(ends):
         return None
     means = [lengths[(ends // window) == k].mean() for k in np.unique(ends // window)]
     return float(min(means)), float(max(means))
@@ -351,7 +356,8 @@ def table1_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -
                 lines.append(f"| {env} | {threshold} | ours: {method} | 0 | pending | pending |")
         for column, (max_return, episodes) in paper.items():
             episodes_text = episodes if episodes == "N/A" else f"{episodes} episodes"
-            lines.append(f"| {env} | {threshold} | paper: {column} ({name}-v1) | - | {max_return} | {episodes_text} |")
+            label = f"paper: {column} ({name}-v1, the paper's budget)"
+            lines.append(f"| {env} | {threshold} | {label} | - | {max_return} | {episodes_text} |")
     lines += [
         "",
         f"Ours: Gymnasium v5 tasks, {mujoco_of(results)} (the runs' recorded versions), {STEPS:,} env steps per run, "
@@ -406,7 +412,10 @@ def comparisons_markdown(rows: list[dict[str, Any]]) -> str:
     """:return: per domain and comparison of :data:`COMPARISONS` with finished runs of both, the share of seed pairs won"""
     groups = groups_of(rows)
     headings = " | ".join(heading for _, heading in COMPARED)
-    lines = [f"| Domain | Method | Baseline | Seeds | {headings} |", "|---|---|---|---:|" + "---:|" * len(COMPARED)]
+    lines = [
+        f"| Domain | Method | Baseline | Seeds | {headings} | 1.00 by chance |",
+        "|---|---|---|---:|" + "---:|" * (len(COMPARED) + 1),
+    ]
     for env in LAUNCH_ENVS:
         for method, baseline in COMPARISONS:
             ours, theirs = groups.get((env, method), []), groups.get((env, baseline), [])
@@ -418,6 +427,7 @@ def comparisons_markdown(rows: list[dict[str, Any]]) -> str:
                 y = [row[column] for row in theirs if row[column] is not None]
                 cells.append(f"{pairs_won(x, y):.2f}" if x and y else "-")
             seeds = f"{len(ours)} x {len(theirs)}"
+            cells.append(f"1/{comb(len(ours) + len(theirs), len(ours))}")
             lines.append(f"| {env} | {method} | {baseline} | {seeds} | " + " | ".join(cells) + " |")
     if len(lines) == 2:
         return "No domain has finished runs of a method and its baseline yet."
@@ -426,10 +436,11 @@ def comparisons_markdown(rows: list[dict[str, Any]]) -> str:
         "",
         "Each cell: the share of the pairs (a seed of the method, a seed of the baseline) in which the method scores "
         "higher, ties counting half (rliable's probability of improvement on one domain). 1.00: every seed of the "
-        f"method above every seed of the baseline; 0.00: every one below. With {n} seeds a side ({n * n} pairs), 1.00 "
-        f"or 0.00 arises by chance alone with probability 1/{comb(2 * n, n)} each where the two do not differ (the {n} "
-        f"runs of the method the top {n} of the {2 * n}), so one domain's 1.00 is a lead, not a proof; the aggregate "
-        "below pools the domains.",
+        "method above every seed of the baseline; 0.00: every one below. 1.00 by chance: the probability that 1.00 "
+        "(and, alike, 0.00) arises by chance alone with these seed counts where the two do not differ, 1 / C(n + m, n) "
+        f"for n seeds of the method and m of the baseline (the n runs of the method the top n of the n + m): with "
+        f"{n} seeds a side ({n * n} pairs) 1/{comb(2 * n, n)}, with one a side 1/2. So one domain's 1.00 is a lead, "
+        "not a proof; the aggregate below pools the domains.",
     ]
     return "\n".join(lines)
 
@@ -485,9 +496,10 @@ def control_variate_markdown(results: list[dict[str, Any]]) -> str:
         "(Eq. 11), below 1 where it removes variance, above 1 where it adds some; mean eta: the cross-fitted "
         "optimal eta of the YAML's `eta_mode: optimal` (DESIGN.md; each fold's eta estimated on the other folds and "
         "clipped to [0, 1]), averaged over the folds; share of samples with eta != 0: of the batch, those whose "
-        "fold's eta is above 0. A ratio near 1 with eta well above 0 means that the critic's term is in the "
-        "estimator but removes no variance from it: its mean is the policy gradient, as without the critic, and "
-        "its noise is no smaller.",
+        "fold's eta is above 0 (for qprop-paper-code, whose conservative eta is 1 where A_hat A_bar > 0 and 0 "
+        "elsewhere, the share of samples where it is 1). A ratio near 1 with eta well above 0 means that the "
+        "critic's term is in the estimator but removes no variance from it: its mean is the policy gradient, as "
+        "without the critic, and its noise is no smaller.",
     ]
     return "\n".join(lines)
 
@@ -592,7 +604,10 @@ def performance_profiles(summary: dict[str, Any], path: Path, reps: int) -> bool
             low, high = np.percentile(boots, [2.5, 97.5], axis=0)
             color = COLORS.get(method)
             ax.plot(
-                taus, performance_profile(matrix, taus), color=color, label=f"{method} ({matrix.shape[0]} runs per domain)"
+                taus,
+                performance_profile(matrix, taus),
+                color=color,
+                label=f"{method} ({matrix.shape[0]} run{'s' if matrix.shape[0] > 1 else ''} per domain)",
             )
             ax.fill_between(taus, low, high, color=color, alpha=0.2, linewidth=0)
         ax.set_title(f"{summary['scores'][key]}, over {len(summary['envs'])} domain(s)")
@@ -630,6 +645,12 @@ def plot_curves(results: list[dict[str, Any]], path: Path) -> None:
     )
     fig.tight_layout()
     fig.savefig(path, dpi=100)
+
+
+def shown_path(path: Path) -> str:
+    """:return: ``path`` relative to the repository root where it lies inside it, else as given"""
+    resolved = path.resolve()
+    return str(resolved.relative_to(ROOT)) if resolved.is_relative_to(ROOT) else str(path)
 
 
 def final_max_cell(runs: list[dict[str, Any]]) -> str:
@@ -831,12 +852,13 @@ def sources_markdown(results: list[dict[str, Any]]) -> str:
 
 #: How a pending run's CPU seconds are estimated: from the CPU seconds per 1M steps of the finished runs that share
 #: the first of these with it (a test of the finished run's key and the pending run's), among the grid's own runs by
-#: (method, env), the runs of the other grids (``--throughput-records``) by (algorithm, env), or both by (algorithm,
-#: env).
+#: (method, env) or by (algorithm, env), the runs of the other grids (``--throughput-records``) by (algorithm, env),
+#: or both by (algorithm, env).
 BASES: dict[str, tuple[str, Callable[[tuple[str, str], tuple[str, str]], bool]]] = {
     "the same method and domain": ("grid", lambda done, pending: done == pending),
+    "the same algorithm and domain in this grid": ("grid_algo", lambda done, pending: done == pending),
     "the same algorithm and domain in the other grids": ("other", lambda done, pending: done == pending),
-    "the other algorithms on the domain": ("both", lambda done, pending: done[1] == pending[1]),
+    "all algorithms on the domain": ("both", lambda done, pending: done[1] == pending[1]),
     "the algorithm on the other domains": ("both", lambda done, pending: done[0] == pending[0]),
     "all finished runs": ("both", lambda done, pending: True),
 }
@@ -876,12 +898,18 @@ def estimate_cpu_seconds(
     """
     method, env = name_domain(name)
     algo = algo_of(method)
-    both: dict[tuple[str, str], list[float]] = defaultdict(list)
+    grid_algo: dict[tuple[str, str], list[float]] = defaultdict(list)
     for (grid_method, grid_env), values in per_million.items():
-        both[algo_of(grid_method), grid_env] += values
+        grid_algo[algo_of(grid_method), grid_env] += values
+    both = defaultdict(list, {key: list(values) for key, values in grid_algo.items()})
     for key, values in (other_grids or {}).items():
         both[key] += values
-    sources = {"grid": (per_million, (method, env)), "other": (other_grids or {}, (algo, env)), "both": (both, (algo, env))}
+    sources = {
+        "grid": (per_million, (method, env)),
+        "grid_algo": (grid_algo, (algo, env)),
+        "other": (other_grids or {}, (algo, env)),
+        "both": (both, (algo, env)),
+    }
     for basis, (source_name, shares) in BASES.items():
         source, pending = sources[source_name]
         values = [v for key, vs in source.items() if shares(key, pending) for v in vs]
@@ -988,9 +1016,13 @@ def progress_markdown(
             + (", ".join(f"`{os.path.relpath(path, ROOT)}`" for path in THROUGHPUT_RECORDS) if other_results else "none")
             + " (300k-step runs on this machine, evaluated every 10k steps, twice as often as here, so their "
             "evaluations weigh a little more in their cost per step; QProp's runs there had other eta modes, whose "
-            "cost is the same). Where neither the grid nor the other grids have run the algorithm on the domain, the "
-            "estimate comes from other domains, and it is low for Ant and Humanoid: a step of theirs costs more than "
-            "one of Reacher or Hopper.",
+            "cost is the same)."
+            + (
+                " Where no run of the grids has the domain, the estimate comes from other domains, and it is low for "
+                "Ant and Humanoid: a step of theirs costs more than one of Reacher or Hopper."
+                if bases.get("the algorithm on the other domains") or bases.get("all finished runs")
+                else ""
+            ),
         ]
     lines += [
         "",
@@ -1088,8 +1120,9 @@ def report(
     sections = [
         "# Table 1: QProp, TRPO and PPO on the seven MuJoCo domains of Gu et al. (2017)",
         "",
-        "Generated by `python -m benchmarks.table1` from the recorded runs in `docs/benchmarks/table1/runs/` (nothing "
-        "in it is typed by hand; rerun the command to refresh it). Files: "
+        "Generated by `python -m benchmarks.table1` from the recorded runs in "
+        + ", ".join(f"`{shown_path(path)}/`" for path in records)
+        + " (nothing in it is typed by hand; rerun the command to refresh it). Files: "
         f"[summary.csv]({link}/summary.csv) (one row per run: `timesteps` the env steps it trained, `final_return` the "
         "mean of its last 3 evaluations within the budget, `curve_mean` empty where its evaluations stop early, "
         "`steps_to_threshold` empty where it never reached the threshold, `wall_s` its wall-clock seconds), "
@@ -1180,7 +1213,9 @@ def report(
     if (out / "performance_profiles.png").is_file() and "skipped" not in summary:
         sections += [
             "Performance profiles (rliable): the fraction of runs whose normalised score exceeds tau, per domain and "
-            "then averaged over the domains, with 95% stratified bootstrap bands:",
+            "then averaged over the domains, with 95% stratified bootstrap bands. The thresholds are not equally hard "
+            "(Swimmer's 90 is passed far more easily than the others): where a profile stays above 0 for large tau, "
+            "that is mostly the runs of the domains whose threshold is low, Swimmer's above all:",
             "",
             f"![Performance profiles]({link}/performance_profiles.png)",
             "",

@@ -131,8 +131,8 @@ def test_report(report: Path) -> None:
     # Table 1's layout: ours (mean ± std over seeds; the threshold with steps and episodes) beside the paper's.
     assert "| Hopper-v5 | 2000 | ours: qprop | 2 (0, 1) | 2750.0 ± 353.6 | 400 ± 141 steps (8 ± 3 episodes), 2/2 |" in text
     assert "| Hopper-v5 | 2000 | ours: trpo | 2 (0, 1) | 1499.5 ± 706.4 | not reached (0/2) |" in text
-    assert "| Hopper-v5 | 2000 | paper: TR-c-Q-Prop (Hopper-v1) | - | 2957 | 5945 episodes |" in text
-    assert "| Humanoid-v5 | 2500 | paper: TRPO (Humanoid-v1) | - | 918 | >30000 episodes |" in text
+    assert "| Hopper-v5 | 2000 | paper: TR-c-Q-Prop (Hopper-v1, the paper's budget) | - | 2957 | 5945 episodes |" in text
+    assert "| Humanoid-v5 | 2500 | paper: TRPO (Humanoid-v1, the paper's budget) | - | 918 | >30000 episodes |" in text
     assert "| Ant-v5 | 3500 | ours: qprop | 0 | pending | pending |" in text
     assert "mujoco 4.1.0" in text and "Source commits of the runs: " in text
     # Progress: 7 of the 69 runs are in the grid (the synthetic seeds 0 and 1), none running (no results folder).
@@ -146,8 +146,9 @@ def test_report(report: Path) -> None:
     # Per domain, the share of seed pairs won: QProp's two Hopper seeds above TRPO's and PPO's on the final and the max
     # return; on the curve mean (QProp 1755, 1875; TRPO 1000, 1999) both above TRPO's seed 0 only. No comparison on
     # Reacher, where QProp has no run.
-    assert "| Hopper-v5 | qprop | trpo | 2 x 2 | 0.50 | 1.00 | 1.00 |" in text
-    assert "| Hopper-v5 | qprop | ppo | 2 x 1 | 1.00 | 1.00 | 1.00 |" in text and "| Reacher-v5 | qprop |" not in text
+    # The last column: the chance of 1.00 by chance alone with these seed counts, 1 / C(n + m, n).
+    assert "| Hopper-v5 | qprop | trpo | 2 x 2 | 0.50 | 1.00 | 1.00 | 1/6 |" in text
+    assert "| Hopper-v5 | qprop | ppo | 2 x 1 | 1.00 | 1.00 | 1.00 | 1/3 |" in text and "| Reacher-v5 | qprop |" not in text
     # The cost's machine line names each machine once, with its count of runs (the 7 runs share one machine).
     assert "; machine: test, 2 cores, test (7 runs). Each run" in text
     # The aggregate covers Hopper, where QProp, TRPO and PPO all ran; Reacher waits for QProp.
@@ -250,10 +251,13 @@ def test_zoo_baselines_table() -> None:
         for seed, (final, best) in enumerate([(600.0, 1000.0), (700.0, 1100.0)])
     ]
     rows.append({"env": "Swimmer-v5", "algo": "ppo", "seed": 0, "final_return": 300.0, "max_return": 320.0})
-    # the training episodes of one Hopper run: mean length 10 in its first 100k steps, 1000 in its second
+    # the training episodes of one Hopper run: mean length 10 in its first 100k steps, 1000 in its second, and one
+    # episode that ends past its budget (left out)
     run = make_record("ppo", "Hopper-v5", 0, curve=[])
-    run["train_episodes"] = {"timesteps": [5_000, 6_000, 150_000], "lengths": [5, 15, 1000]}
+    run["steps"] = 200_000
+    run["train_episodes"] = {"timesteps": [5_000, 6_000, 150_000, 200_004], "lengths": [5, 15, 1000, 2000]}
     swimmer = make_record("ppo", "Swimmer-v5", 0, curve=[])  # episodes of one length: nothing to say
+    swimmer["steps"] = 200_000
     swimmer["train_episodes"] = {"timesteps": [1000, 150_000], "lengths": [1000, 1000]}
     assert table1.episode_length_range(run) == (10.0, 1000.0) and table1.episode_length_range({}) is None
     table = table1.zoo_baselines_markdown(rows, [run, swimmer])
@@ -297,8 +301,9 @@ def test_paper_table_as_printed() -> None:
 
 
 def test_cost_estimate_bases() -> None:
-    """A pending run's cost: the grid's own runs of its method and domain first, then the other grids' runs of its
-    algorithm (any QProp variant counts as qprop) and domain, then both, by domain and then by algorithm."""
+    """A pending run's cost: the grid's own runs of its method and domain first, then the grid's and then the other
+    grids' runs of its algorithm (any QProp variant counts as qprop) and domain, then both, by domain and then by
+    algorithm."""
     grid = {("trpo", "Hopper-v5"): [100.0], ("ppo", "Ant-v5"): [400.0]}
     other = {("qprop", "Hopper-v5"): [300.0, 500.0], ("ppo", "Hopper-v5"): [200.0]}
     million = table1.STEPS / 1e6
@@ -306,7 +311,13 @@ def test_cost_estimate_bases() -> None:
     assert estimate("trpo_Hopper-v5_s1", grid, other) == (100.0 * million, "the same method and domain")
     for name in ("qprop_Hopper-v5_s0", "qprop-paper-code_Hopper-v5_s0"):
         assert estimate(name, grid, other) == (400.0 * million, "the same algorithm and domain in the other grids")
-    assert estimate("trpo_Ant-v5_s0", grid, other) == (400.0 * million, "the other algorithms on the domain")
+    assert estimate("trpo_Ant-v5_s0", grid, other) == (400.0 * million, "all algorithms on the domain")
+    # the grid's own run of the algorithm on the domain comes before the other grids' (QProp variants count as qprop)
+    grid_qprop = {**grid, ("qprop", "Hopper-v5"): [700.0]}
+    assert estimate("qprop-paper-code_Hopper-v5_s0", grid_qprop, other) == (
+        700.0 * million,
+        "the same algorithm and domain in this grid",
+    )
     assert estimate("ppo_Swimmer-v5_s0", grid, other) == (300.0 * million, "the algorithm on the other domains")
     assert estimate("trpo_Swimmer-v5_s0", {}, {}) == (None, "no finished run")
     results = [{"name": "qprop-paper-code_Hopper-v5_s0", "algo": "qprop", "env": "Hopper-v5", "cpu_time_s": 50.0,
