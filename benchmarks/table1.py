@@ -22,8 +22,9 @@ refused; default ``docs/benchmarks/table1/runs``) and writes:
 - into ``--out`` (default ``docs/benchmarks/table1/``): ``summary.csv`` (one row per run: ``env, algo, seed,
   timesteps, max_return, final_return, curve_mean, steps_to_threshold, wall_s``), ``aggregate.json``,
   ``curves.png`` (the seven domains) and ``performance_profiles.png``;
-- in place, the tables that the README marks (``--page``, see :func:`benchmarks.analyze.fill_page`): its Results
-  section's Table 1 figures, ``pending`` in the cells whose runs have not finished.
+- in place, the tables that the README marks (``--page``, see :func:`benchmarks.analyze.fill_page` and
+  :func:`fill_comparisons`): its Results section's Table 1 figures and the shares of seed pairs won, ``pending`` in
+  the cells whose runs have not finished.
 
 The numbers are those of ``benchmarks.analyze`` (:func:`analyze.seed_stats`: max return, final return = the mean of
 the last 3 evaluations, mean of the evaluation curve, steps to threshold; :func:`analyze.aggregate`: IQM and probability of
@@ -189,6 +190,8 @@ SUMMARY_FIELDS = [
 ]
 
 COLORS = {"qprop": "C0", "trpo": "C1", "ppo": "C2", "qprop-paper-code": "C3"}
+#: Each method's name in the README's table (:func:`comparisons_compact_markdown`).
+LABELS = {"qprop": "QProp", "trpo": "TRPO", "ppo": "PPO", "qprop-paper-code": "QProp, paper's code"}
 
 
 def grid_specs() -> list[run.RunSpec]:
@@ -443,6 +446,46 @@ def comparisons_markdown(rows: list[dict[str, Any]]) -> str:
         "not a proof; the aggregate below pools the domains.",
     ]
     return "\n".join(lines)
+
+
+#: A block of a page that :func:`fill_comparisons` fills: ``<!-- table1: comparisons -->``, the table, ``<!-- /table1 -->``.
+PAGE_COMPARISONS = re.compile(r"(?P<open><!-- table1: comparisons -->\n)(?P<body>.*?)(?P<close><!-- /table1 -->)", re.S)
+
+
+def comparisons_compact_markdown(rows: list[dict[str, Any]]) -> str:
+    """
+    :return: per domain and comparison of :data:`COMPARISONS`, the share of seed pairs won on the curve mean and on
+        the final return, with the seed counts ("pending" where either side has no finished run; "-" where the
+        method does not run on the domain): the README's short form of :func:`comparisons_markdown`
+    """
+    groups = groups_of(rows)
+    lines = [
+        "| Domain | " + " | ".join(f"{LABELS[method]} > {LABELS[baseline]}" for method, baseline in COMPARISONS) + " |",
+        "|---|" + "---:|" * len(COMPARISONS),
+    ]
+    for env in LAUNCH_ENVS:
+        cells = []
+        for method, baseline in COMPARISONS:
+            ours, theirs = groups.get((env, method), []), groups.get((env, baseline), [])
+            if "qprop-paper-code" in (method, baseline) and env not in PAPER_CODE_ENVS:
+                cells.append("-")
+            elif not ours or not theirs:
+                cells.append("pending")
+            else:
+                shares = []
+                for column in ("curve_mean", "final_return"):
+                    x = [row[column] for row in ours if row[column] is not None]
+                    y = [row[column] for row in theirs if row[column] is not None]
+                    shares.append(f"{pairs_won(x, y):.2f}" if x and y else "-")
+                cells.append(f"{shares[0]} / {shares[1]} ({len(ours)} x {len(theirs)})")
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def fill_comparisons(text: str, rows: list[dict[str, Any]]) -> str:
+    """:return: ``text`` with the blocks that :data:`PAGE_COMPARISONS` marks filled by :func:`comparisons_compact_markdown`"""
+    table = comparisons_compact_markdown(rows)
+    return PAGE_COMPARISONS.sub(lambda match: f"{match['open']}{table}\n{match['close']}", text)
 
 
 #: Where in a run :func:`control_variate_markdown` reads the critic's diagnostics: its first and its last 200k steps.
@@ -1088,11 +1131,14 @@ def report(
     table_rows = [row for row in analyze.summarize(results) if row["env"] in DOMAINS]
     table_rows.sort(key=lambda row: (DOMAINS.index(row["env"]), method_sort_key(row["method"])))
     # the pages' tables, before any file is written (a malformed one stops the report); cells not yet run: pending
-    filled = {page: analyze.fill_page(page.read_text(), table_rows, missing="pending") for page in pages or []}
+    rows = run_rows(results)
+    filled = {
+        page: fill_comparisons(analyze.fill_page(page.read_text(), table_rows, missing="pending"), rows)
+        for page in pages or []
+    }
     existing = [path for path in (throughput_records or []) if path.is_dir()]
     other_results = [r for r in load_results(existing) if r["env"] in DOMAINS] if existing else []
     out.mkdir(parents=True, exist_ok=True)
-    rows = run_rows(results)
     written = [out / "summary.csv", out / "aggregate.json", out / "curves.png"]
     write_summary(rows, out / "summary.csv")
     plot_curves(results, out / "curves.png")
@@ -1260,8 +1306,9 @@ def main(argv: list[str] | None = None) -> int:
         default=[ROOT / "README.md"],
         metavar="PAGE",
         help='markdown pages whose tables marked <!-- analyze: COLUMN envs=ENV,... [digits=N] METHOD="LABEL" ... --> '
-        "... <!-- /analyze --> to fill in place from the grid's runs, 'pending' where a cell has none yet (default: "
-        "the README's; none with a bare --page)",
+        "... <!-- /analyze --> (and <!-- table1: comparisons --> ... <!-- /table1 -->, the shares of seed pairs won) "
+        "to fill in place from the grid's runs, 'pending' where a cell has none yet (default: the README's; none with "
+        "a bare --page)",
     )
     parser.add_argument(
         "--measure-random", action="store_true", help="measure the random policy's scores into OUT/random_scores.json"

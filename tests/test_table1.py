@@ -61,6 +61,10 @@ README = """# Results
 
 <!-- analyze: max_return envs=Hopper-v5,Reacher-v5,Ant-v5 digits=1 qprop=QProp trpo=TRPO ppo=PPO -->
 <!-- /analyze -->
+
+<!-- table1: comparisons -->
+an old table
+<!-- /table1 -->
 """
 
 
@@ -143,6 +147,12 @@ def test_report(report: Path) -> None:
     readme = (report.parent / "README.md").read_text()
     assert "| Hopper-v5 | 2750.0 ± 353.6 (2) | 1499.5 ± 706.4 (2) | 900.0 (1) |" in readme
     assert "| Reacher-v5 | pending | -4.0 (1) | -8.0 (1) |" in readme and "| Ant-v5 | pending | pending | pending |" in readme
+    # Its comparisons: the shares of seed pairs won (curve mean / final return), as the report's table has them;
+    # pending where a side has no run, "-" for the paper's code off its two domains.
+    assert "| Domain | QProp > TRPO | QProp > PPO | QProp, paper's code > QProp |" in readme and "an old" not in readme
+    assert "| Hopper-v5 | 0.50 / 1.00 (2 x 2) | 1.00 / 1.00 (2 x 1) | - | - |" in readme
+    assert "| Reacher-v5 | pending | pending | - | - |" in readme
+    assert "| HalfCheetah-v5 | pending | pending | pending | pending |" in readme
     # Per domain, the share of seed pairs won: QProp's two Hopper seeds above TRPO's and PPO's on the final and the max
     # return; on the curve mean (QProp 1755, 1875; TRPO 1000, 1999) both above TRPO's seed 0 only. No comparison on
     # Reacher, where QProp has no run.
