@@ -542,7 +542,10 @@ def control_variate_markdown(results: list[dict[str, Any]]) -> str:
         "fold's eta is above 0 (for qprop-paper-code, whose conservative eta is 1 where A_hat A_bar > 0 and 0 "
         "elsewhere, the share of samples where it is 1). A ratio near 1 with eta well above 0 means that the "
         "critic's term is in the estimator but removes no variance from it: its mean is the policy gradient, as "
-        "without the critic, and its noise is no smaller.",
+        "without the critic, and its noise is no smaller. qprop-paper-code's ratio does not compare with the "
+        "others': its conservative eta subtracts A_bar only where A_hat A_bar > 0, and there (A_hat - A_bar)^2 < "
+        "A_hat^2 whenever |A_bar| < 2 |A_hat|, so it lowers the variance through the same choice of samples by "
+        "their sampled action that biases it.",
     ]
     return "\n".join(lines)
 
