@@ -48,7 +48,8 @@ deviations are sample standard deviations (ddof=1) over seeds; with a single see
 evaluations within a run's step budget count (a run may train a little past it to finish its last batch).
 
 The header's commands (run.py's and each run's zoo command) are written to be rerun from the repository root:
-``python`` for the interpreter, paths relative to the root the runs ran in (see ``rerunnable``).
+``python`` for the interpreter, paths relative to the root the runs ran in (see ``benchmarks.common.rerunnable``;
+``run --record`` writes the records it copies in the same form).
 
 Example::
 
@@ -74,8 +75,8 @@ from matplotlib.figure import Figure
 from benchmarks.common import (
     DOCS,
     N_FINAL_EVALS,
+    PYTHON_NAME,
     RESULTS,
-    ROOT,
     curve_mean,
     episodes_by,
     eval_curve,
@@ -84,6 +85,8 @@ from benchmarks.common import (
     max_return,
     method_of,
     reaches_budget,
+    rerunnable,
+    result_root,
     threshold_crossing,
 )
 
@@ -139,64 +142,6 @@ def threshold_for(env: str, overrides: dict[str, float] | None = None) -> float 
         if key in overrides:
             return overrides[key]
     return THRESHOLDS.get(name)
-
-
-#: An interpreter's file name: python, python3, python3.11.
-PYTHON_NAME = re.compile(r"python(\d+(\.\d+)*)?")
-
-
-def guess_root(words: Sequence[str]) -> str | None:
-    """
-    :param words: a command line, split
-    :return: the repository root a command of run.py ran in, taken from its first absolute path with a
-        ``benchmarks`` folder in it (the results folder, by default ``<root>/benchmarks/results``), or None. For
-        results written before run.py recorded ``root`` in result.json, and for reports written from them.
-    """
-    for word in words[1:]:
-        path = Path(word.partition("=")[2] if word.startswith("-") else word)
-        if path.is_absolute():
-            for parent in path.parents:
-                if parent.name == "benchmarks":
-                    return str(parent.parent)
-    return None
-
-
-def rerunnable(command: str, root: str | None = None) -> str:
-    """
-    :param command: a command line as run.py recorded it (``shlex``-quoted), with the absolute paths of the machine
-        that ran it, e.g. ``/venv/bin/python -m sb3_qprop.zoo train ... -f /repo/benchmarks/results/runs/NAME``
-    :param root: the repository root it ran in (default: :func:`guess_root`)
-    :return: the command as a reader runs it from the repository root: the interpreter as ``python``, the paths
-        under ``root``, or under this checkout's root, (also as ``--option=PATH``) relative to it, a script of the
-        benchmarks (``python benchmarks/run.py``, as they ran before they became a package) as its module (``python -m
-        benchmarks.run``), everything else unchanged
-    """
-    words = shlex.split(command)
-    if not words:
-        return command
-    root = root or guess_root(words)
-    if PYTHON_NAME.fullmatch(Path(words[0]).name):
-        words[0] = "python"
-
-    def relative(path: str) -> str:
-        # the root the run ran in, or this checkout's (a grid run from a second worktree into this one's folders)
-        for base in (root, str(ROOT)):
-            if base and Path(path).is_absolute() and Path(path).is_relative_to(base):
-                return str(Path(path).relative_to(base))
-        return path
-
-    for i, word in enumerate(words[1:], start=1):
-        option, sep, value = word.partition("=")
-        words[i] = f"{option}={relative(value)}" if word.startswith("-") and sep else relative(word)
-    script = re.fullmatch(r"benchmarks/(\w+)\.py", words[1]) if len(words) > 1 and words[0] == "python" else None
-    if script:  # run as a script before the benchmarks became a package: now a module
-        words[1:2] = ["-m", f"benchmarks.{script.group(1)}"]
-    return shlex.join(words)
-
-
-def result_root(result: dict[str, Any]) -> str | None:
-    """:return: the repository root a run ran in: as run.py recorded it, else guessed from its zoo command"""
-    return result.get("root") or guess_root(shlex.split(result["command"]))
 
 
 def relativise_report(text: str) -> str:

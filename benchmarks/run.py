@@ -49,7 +49,16 @@ from typing import Any
 import numpy as np
 import yaml
 
-from benchmarks.common import RESULTS, ROOT, command_line, final_return, max_return, read_json, write_json
+from benchmarks.common import (
+    RESULTS,
+    ROOT,
+    command_line,
+    final_return,
+    max_return,
+    read_json,
+    record_of,
+    write_json,
+)
 from benchmarks.machine import machine, versions
 from benchmarks.train_log import parse_tables
 
@@ -482,7 +491,7 @@ def finish(running: Running, args: argparse.Namespace) -> dict[str, Any] | None:
     write_json(running.run_dir / "result.json", result)
     if args.record is not None:
         args.record.mkdir(parents=True, exist_ok=True)
-        write_json(args.record / f"{name}.json", result, compact=True)
+        write_json(args.record / f"{name}.json", record_of(result), compact=True)
     returns = result["eval"]["mean_returns"]
     cpu = f" ({running.cpu_time:.0f} CPU s)" if running.cpu_time is not None else ""
     log(
@@ -503,7 +512,7 @@ def backfill_train_log(run_dir: Path, record: Path | None) -> None:
     result["train_log"] = train_log(run_dir)
     write_json(result_path, result)
     if record is not None and (record / f"{run_dir.name}.json").is_file():
-        write_json(record / f"{run_dir.name}.json", result, compact=True)
+        write_json(record / f"{run_dir.name}.json", record_of(result), compact=True)
     log(f"train_log added to {run_dir.name}")
 
 

@@ -54,8 +54,19 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from benchmarks import analyze, run
-from benchmarks.analyze import mean_std, method_sort_key, rerunnable, seed_stats, threshold_for
-from benchmarks.common import DOCS, RESULTS, ROOT, eval_curve, load_results, method_of, reaches_budget, read_json
+from benchmarks.analyze import mean_std, method_sort_key, seed_stats, threshold_for
+from benchmarks.common import (
+    DOCS,
+    RESULTS,
+    ROOT,
+    eval_curve,
+    load_results,
+    method_of,
+    reaches_budget,
+    read_json,
+    rerunnable,
+    result_root,
+)
 from benchmarks.machine import versions
 
 #: The domains in the paper's order (its Table 1's rows), as Gymnasium v5 ids.
@@ -1165,7 +1176,7 @@ def report(
     if performance_profiles(summary, out / "performance_profiles.png", reps):
         written.append(out / "performance_profiles.png")
     link = os.path.relpath(out, report_path.parent)  # the report's links to the files in ``out``
-    runner_commands = analyze.unique([rerunnable(r["runner_command"], analyze.result_root(r)) for r in results])
+    runner_commands = analyze.unique([rerunnable(r["runner_command"], result_root(r)) for r in results])
     sections = [
         "# Table 1: QProp, TRPO and PPO on the seven MuJoCo domains of Gu et al. (2017)",
         "",

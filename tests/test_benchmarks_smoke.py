@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from benchmarks import analyze, run
+from benchmarks import analyze, common, run
 from benchmarks.common import ROOT, read_json
 
 ENV_ID = "Pendulum-v1"
@@ -179,17 +179,27 @@ def test_rerunnable_commands() -> None:
         "python -m sb3_qprop.zoo train --algo qprop --env Hopper-v5 -n 300000 "
         "-f benchmarks/results_abl/runs/qprop-none_Hopper-v5_s0 --hyperparams 'eta_mode:'\"'\"'none'\"'\"''"
     )
-    assert analyze.guess_root(zoo.split()) == "/work/bench"
-    assert analyze.rerunnable(zoo) == expected
-    assert analyze.rerunnable(zoo, "/work/bench") == expected
-    assert analyze.rerunnable("/usr/bin/python3.11 /repo/benchmarks/run.py --results=/repo/out", "/repo") == (
+    assert common.guess_root(zoo.split()) == "/work/bench"
+    assert common.rerunnable(zoo) == expected
+    assert common.rerunnable(zoo, "/work/bench") == expected
+    assert common.rerunnable("/usr/bin/python3.11 /repo/benchmarks/run.py --results=/repo/out", "/repo") == (
         "python -m benchmarks.run --results=out"
     )
-    assert analyze.rerunnable("/usr/bin/python3.11 -m benchmarks.run --results=/repo/out", "/repo") == (
+    assert common.rerunnable("/usr/bin/python3.11 -m benchmarks.run --results=/repo/out", "/repo") == (
         "python -m benchmarks.run --results=out"
     )
+    # A record (run --record, committed) holds the commands in this form and root ".", whichever root it ran in
+    result = {"seed": 0, "command": zoo, "runner_command": "/venv/bin/python3 -m benchmarks.run --results=/work/bench/r"}
+    result["root"] = "/work/bench"
+    assert common.record_of(result) == {
+        "seed": 0,
+        "command": expected,
+        "runner_command": "python -m benchmarks.run --results=r",
+        "root": ".",
+    }
+    assert common.record_of(common.record_of(result)) == common.record_of(result)  # a record is its own record
     runner = "/root/venv/bin/python benchmarks/run.py --seeds 0 --results /tmp/results"  # nothing under a root
-    assert analyze.rerunnable(runner) == "python -m benchmarks.run --seeds 0 --results /tmp/results"
+    assert common.rerunnable(runner) == "python -m benchmarks.run --seeds 0 --results /tmp/results"
     report = f"# Benchmark\n\nRunner commands:\n\n```\n{runner}\n{zoo}\n```\n"
     assert analyze.relativise_report(report) == (
         "# Benchmark\n\nRunner commands:\n\n```\n"
@@ -255,6 +265,11 @@ def test_record_counts_as_done(tmp_path: Path) -> None:
     steps = recorded["train_log"]["time/total_timesteps"]  # the training tables printed by SB3's logger
     assert len(steps) >= 2 and len(recorded["train_log"]["train/explained_variance"]) == len(steps)
     assert recorded["eval"]["timesteps"] == [500, 1000, 1500]
+    # The record names neither this checkout nor the interpreter's path: its commands rerun from the repository root
+    text = (record / f"trpo_{ENV_ID}_s0.json").read_text()
+    assert recorded["root"] == "." and str(ROOT) not in text and sys.executable not in text
+    assert recorded["runner_command"].startswith("python -m benchmarks.run ")
+    assert recorded["command"].startswith("python -m sb3_qprop.zoo train ")
     process = run_module("run", *args, "--results", str(tmp_path / "second"), "--record", str(record))
     assert "1 done before, 0 to run" in process.stdout
     assert not (tmp_path / "second" / "runs" / f"trpo_{ENV_ID}_s0").exists()
