@@ -45,6 +45,7 @@ import shlex
 import sys
 from collections import Counter, defaultdict
 from collections.abc import Callable
+from dataclasses import dataclass
 from math import comb
 from pathlib import Path
 from typing import Any
@@ -422,27 +423,50 @@ def pairs_won(values: list[float], baseline: list[float]) -> float:
     return analyze.probability_of_improvement(np.array(values)[:, None], np.array(baseline)[:, None])
 
 
-def comparisons_markdown(rows: list[dict[str, Any]]) -> str:
-    """:return: per domain and comparison of :data:`COMPARISONS` with finished runs of both, the share of seed pairs won"""
+@dataclass(frozen=True)
+class Comparison:
+    """A method against a baseline on one domain: the seeds each has finished and the share of seed pairs won."""
+
+    seeds: int
+    baseline_seeds: int
+    #: by column of :data:`COMPARED`: :func:`pairs_won`, or None where a side has no value (a run that stops early)
+    shares: dict[str, float | None]
+
+
+def domain_comparisons(rows: list[dict[str, Any]]) -> dict[tuple[str, str, str], Comparison]:
+    """:return: by (domain, method, baseline) of :data:`COMPARISONS` with finished runs of both, their comparison"""
     groups = groups_of(rows)
-    headings = " | ".join(heading for _, heading in COMPARED)
-    lines = [
-        f"| Domain | Method | Baseline | Seeds | {headings} | 1.00 by chance |",
-        "|---|---|---|---:|" + "---:|" * (len(COMPARED) + 1),
-    ]
+    comparisons = {}
     for env in LAUNCH_ENVS:
         for method, baseline in COMPARISONS:
             ours, theirs = groups.get((env, method), []), groups.get((env, baseline), [])
             if not ours or not theirs:
                 continue
-            cells = []
+            shares = {}
             for column, _ in COMPARED:
                 x = [row[column] for row in ours if row[column] is not None]
                 y = [row[column] for row in theirs if row[column] is not None]
-                cells.append(f"{pairs_won(x, y):.2f}" if x and y else "-")
-            seeds = f"{len(ours)} x {len(theirs)}"
-            cells.append(f"1/{comb(len(ours) + len(theirs), len(ours))}")
-            lines.append(f"| {env} | {method} | {baseline} | {seeds} | " + " | ".join(cells) + " |")
+                shares[column] = pairs_won(x, y) if x and y else None
+            comparisons[env, method, baseline] = Comparison(len(ours), len(theirs), shares)
+    return comparisons
+
+
+def share_cell(share: float | None) -> str:
+    """:return: a share of pairs won as a table shows it: two decimals, "-" where there is none"""
+    return "-" if share is None else f"{share:.2f}"
+
+
+def comparisons_markdown(rows: list[dict[str, Any]]) -> str:
+    """:return: per domain and comparison of :data:`COMPARISONS` with finished runs of both, the share of seed pairs won"""
+    headings = " | ".join(heading for _, heading in COMPARED)
+    lines = [
+        f"| Domain | Method | Baseline | Seeds | {headings} | 1.00 by chance |",
+        "|---|---|---|---:|" + "---:|" * (len(COMPARED) + 1),
+    ]
+    for (env, method, baseline), comparison in domain_comparisons(rows).items():
+        n, m = comparison.seeds, comparison.baseline_seeds
+        cells = [share_cell(comparison.shares[column]) for column, _ in COMPARED] + [f"1/{comb(n + m, n)}"]
+        lines.append(f"| {env} | {method} | {baseline} | {n} x {m} | " + " | ".join(cells) + " |")
     if len(lines) == 2:
         return "No domain has finished runs of a method and its baseline yet."
     n = len(SEEDS)
@@ -469,7 +493,7 @@ def comparisons_compact_markdown(rows: list[dict[str, Any]]) -> str:
         the final return, with the seed counts ("pending" where either side has no finished run; "-" where the
         method does not run on the domain): the README's short form of :func:`comparisons_markdown`
     """
-    groups = groups_of(rows)
+    comparisons = domain_comparisons(rows)
     lines = [
         "| Domain | " + " | ".join(f"{LABELS[method]} > {LABELS[baseline]}" for method, baseline in COMPARISONS) + " |",
         "|---|" + "---:|" * len(COMPARISONS),
@@ -477,18 +501,14 @@ def comparisons_compact_markdown(rows: list[dict[str, Any]]) -> str:
     for env in LAUNCH_ENVS:
         cells = []
         for method, baseline in COMPARISONS:
-            ours, theirs = groups.get((env, method), []), groups.get((env, baseline), [])
+            comparison = comparisons.get((env, method, baseline))
             if "qprop-paper-code" in (method, baseline) and env not in PAPER_CODE_ENVS:
                 cells.append("-")
-            elif not ours or not theirs:
+            elif comparison is None:
                 cells.append("pending")
             else:
-                shares = []
-                for column in ("curve_mean", "final_return"):
-                    x = [row[column] for row in ours if row[column] is not None]
-                    y = [row[column] for row in theirs if row[column] is not None]
-                    shares.append(f"{pairs_won(x, y):.2f}" if x and y else "-")
-                cells.append(f"{shares[0]} / {shares[1]} ({len(ours)} x {len(theirs)})")
+                shares = " / ".join(share_cell(comparison.shares[column]) for column in ("curve_mean", "final_return"))
+                cells.append(f"{shares} ({comparison.seeds} x {comparison.baseline_seeds})")
         lines.append(f"| {env} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
