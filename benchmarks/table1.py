@@ -483,6 +483,128 @@ def comparisons_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def paper_figure(text: str) -> float:
+    """
+    :param text: a figure of :data:`PAPER_TABLE1` as printed: a number, a bound (``>3492``: above it; ``>30000``
+        episodes: not crossed within the 30k episodes) or ``N/A`` (never crossed)
+    :return: the number (a bound's number), inf for N/A
+    """
+    return float("inf") if text == "N/A" else float(text.lstrip(">"))
+
+
+def order_cell(first: float, second: float, names: tuple[str, str]) -> str:
+    """:return: the name of the higher of ``first`` and ``second``, "tie" where they are equal"""
+    return names[0] if first > second else names[1] if second > first else "tie"
+
+
+#: The lines of ours set against the paper's TR-c-Q-Prop, each against our TRPO: (method, domains or None for all).
+PAPER_ORDER_LINES = [("qprop", None), ("qprop-paper-code", PAPER_CODE_ENVS)]
+
+
+def paper_order_markdown(rows: list[dict[str, Any]]) -> str:
+    """
+    :return: per domain, the order of the paper's TR-c-Q-Prop and TRPO (max average return, episodes to threshold)
+        beside the order of our QProp (and the paper-code line on its domains) and our TRPO at 1M steps, and a summary
+        of where the two orders agree: whether the paper's Table 1 holds at this budget
+    """
+    groups = groups_of(rows)
+    lines = [
+        "| Domain | Paper: max return, TR-c-Q-Prop / TRPO | Paper: higher | Ours | Ours: max return, line / TRPO "
+        "| Ours: higher | As in the paper | Ours: line > TRPO, seed pairs | Paper: episodes to threshold, TR-c-Q-Prop "
+        "/ TRPO | Paper: sooner | Ours: seeds that crossed |",
+        "|---|---:|---|---|---:|---|---|---:|---:|---|---|",
+    ]
+    comparisons = domain_comparisons(rows)
+    agreements: dict[str, list[tuple[str, bool]]] = defaultdict(list)
+    paper_higher = []
+    for env in LAUNCH_ENVS:
+        name = env.split("-v")[0]
+        _, paper = PAPER_TABLE1[name]
+        (q_max, q_episodes), (t_max, t_episodes) = paper["TR-c-Q-Prop"], paper["TRPO"]
+        paper_order = order_cell(paper_figure(q_max), paper_figure(t_max), ("TR-c-Q-Prop", "TRPO"))
+        sooner = order_cell(-paper_figure(q_episodes), -paper_figure(t_episodes), ("TR-c-Q-Prop", "TRPO"))
+        if paper_order == "TR-c-Q-Prop":
+            paper_higher.append(env)
+        for method, envs in PAPER_ORDER_LINES:
+            if envs is not None and env not in envs:
+                continue
+            ours, theirs = groups.get((env, method), []), groups.get((env, "trpo"), [])
+            crossed = ", ".join(
+                f"{label} {sum(row['steps_to_threshold'] is not None for row in runs)}/{len(runs)}"
+                for label, runs in ((LABELS[method], ours), ("TRPO", theirs))
+                if runs
+            )
+            if ours and theirs:
+                ours_max = float(np.mean([row["max_return"] for row in ours]))
+                trpo_max = float(np.mean([row["max_return"] for row in theirs]))
+                maxima = f"{ours_max:.1f} / {trpo_max:.1f} ({len(ours)} x {len(theirs)})"
+                order = order_cell(ours_max, trpo_max, (LABELS[method], "TRPO"))
+                same = [order == LABELS[method], order == "tie"] == [paper_order == "TR-c-Q-Prop", paper_order == "tie"]
+                agreements[method].append((env, same))
+                as_paper = "yes" if same else "no"
+                share = share_cell(comparisons[env, method, "trpo"].shares["max_return"])
+            else:
+                maxima, order, as_paper, share = "pending", "pending", "pending", "pending"
+            lines.append(
+                f"| {env} | {q_max} / {t_max} | {paper_order} | {LABELS[method]} | {maxima} | {order} | {as_paper} "
+                f"| {share} | {q_episodes} / {t_episodes} | {sooner} | {crossed or 'pending'} |"
+            )
+    lines += ["", paper_order_summary(paper_higher, agreements), "", headline_markdown(groups)]
+    return "\n".join(lines)
+
+
+#: The paper's headline domain: its abstract's and its Table 1's largest gain of Q-Prop over TRPO.
+HEADLINE_ENV = "Humanoid-v5"
+
+
+def headline_markdown(groups: dict[tuple[str, str], list[dict[str, Any]]]) -> str:
+    """:return: the sentence on the headline domain: the paper's max returns beside ours, each line's mean over seeds"""
+    name = HEADLINE_ENV.split("-v")[0]
+    _, paper = PAPER_TABLE1[name]
+    (q_max, _), (t_max, _) = paper["TR-c-Q-Prop"], paper["TRPO"]
+    ratio = paper_figure(q_max) / paper_figure(t_max)
+    ours = []
+    for method in METHODS:
+        runs = groups.get((HEADLINE_ENV, method), [])
+        if runs:
+            seeds = "1 seed" if len(runs) == 1 else f"{len(runs)} seeds"
+            ours.append(f"{LABELS[method]} {mean_std([row['max_return'] for row in runs])} ({seeds})")
+        elif method != "qprop-paper-code" or HEADLINE_ENV in PAPER_CODE_ENVS:
+            ours.append(f"{LABELS[method]} pending")
+    return (
+        f"The headline, {name}: in the paper TR-c-Q-Prop's max average return is above {q_max.lstrip('>')} against "
+        f"TRPO's {t_max} ({ratio:.1f} times it or more), in up to 30k episodes (of order 1e7 steps). Ours at "
+        f"{STEPS:,} steps, max average return (mean ± std): " + ", ".join(ours) + "."
+    )
+
+
+def paper_order_summary(paper_higher: list[str], agreements: dict[str, list[tuple[str, bool]]]) -> str:
+    """:return: the sentences under :func:`paper_order_markdown`'s table: where the orders agree, and the caveats"""
+    names = ", ".join(env.split("-v")[0] for env in paper_higher)
+    text = (
+        f"In the paper's Table 1, TR-c-Q-Prop's max average return is above TRPO's on {len(paper_higher)} of "
+        f"{len(DOMAINS)} domains ({names}). "
+    )
+    for method, compared in agreements.items():
+        same = [env.split("-v")[0] for env, agrees in compared if agrees]
+        other = [env.split("-v")[0] for env, agrees in compared if not agrees]
+        domains = "domain" if len(compared) == 1 else "domains"
+        text += (
+            f"Ours at {STEPS:,} steps, {LABELS[method]} against TRPO (mean over the seeds): the paper's order on "
+            f"{len(same)} of the {len(compared)} {domains} with runs of both ({', '.join(same) or 'none'})"
+            + (f", not on {', '.join(other)}. " if other else ". ")
+        )
+    if not agreements:
+        text += "No domain has finished runs of QProp and TRPO yet. "
+    return text + (
+        "The paper's figures are each the best of a hyperparameter sweep, on the v1 tasks, in the first 30k episodes "
+        "(up to 30M steps; its Humanoid runs were of order 1e7 steps); ours are one setting per domain (the YAMLs), on "
+        "the v5 tasks, at 1M steps. So an order at 1M says whether the paper's ranking holds where a user trains, not "
+        "whether its numbers do; an order of means over 3 seeds can be noise (the column of seed pairs says how clear "
+        "each is: the share of the pairs, a seed of ours and a seed of TRPO, in which ours has the higher max return)."
+    )
+
+
 #: A block of a page that :func:`fill_comparisons` fills: ``<!-- table1: comparisons -->``, the table, ``<!-- /table1 -->``.
 PAGE_COMPARISONS = re.compile(r"(?P<open><!-- table1: comparisons -->\n)(?P<body>.*?)(?P<close><!-- /table1 -->)", re.S)
 
@@ -1258,6 +1380,10 @@ def report(
         "## Where each method wins and loses, per domain",
         "",
         comparisons_markdown(rows),
+        "",
+        "## Does the paper's Table 1 hold at 1M steps?",
+        "",
+        paper_order_markdown(rows),
         "",
         "## What QProp's control variate did",
         "",

@@ -159,6 +159,16 @@ def test_report(report: Path) -> None:
     # The last column: the chance of 1.00 by chance alone with these seed counts, 1 / C(n + m, n).
     assert "| Hopper-v5 | qprop | trpo | 2 x 2 | 0.50 | 1.00 | 1.00 | 1/6 |" in text
     assert "| Hopper-v5 | qprop | ppo | 2 x 1 | 1.00 | 1.00 | 1.00 | 1/3 |" in text and "| Reacher-v5 | qprop |" not in text
+    # Does the paper's Table 1 hold: its order (TR-c-Q-Prop above TRPO on Hopper's max return, TRPO sooner to the
+    # threshold) beside ours (means 2750 and 1499.5, both QProp seeds above both TRPO seeds); pending without QProp.
+    assert (
+        "| Hopper-v5 | 2957 / 2486 | TR-c-Q-Prop | QProp | 2750.0 / 1499.5 (2 x 2) | QProp | yes | 1.00 | 5945 / 5715 "
+        "| TRPO | QProp 2/2, TRPO 0/2 |" in text
+    )
+    assert "| Reacher-v5 | -6.0 / -6.7 | TR-c-Q-Prop | QProp | pending | pending | pending | pending |" in text
+    assert "above TRPO's on 5 of 7 domains (Reacher, Hopper, HalfCheetah, Walker2d, Humanoid)" in text
+    assert "the paper's order on 1 of the 1 domain with runs of both (Hopper). The paper's figures" in text
+    assert "Ours at 1,000 steps, max average return (mean ± std): QProp pending, TRPO pending, PPO pending" in text
     # The cost's machine line names each machine once, with its count of runs (the 7 runs share one machine).
     assert "; machine: test, 2 cores, test (7 runs). Each run" in text
     # The aggregate covers Hopper, where QProp, TRPO and PPO all ran; Reacher waits for QProp.
@@ -200,6 +210,14 @@ def test_merge_refuses_conflicting_duplicates(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="different results"):
         table1.main(["--records", str(first), str(tmp_path / "c"), "--report", str(tmp_path / "r.md"), "--out", str(tmp_path),
                      "--page"])  # fmt: skip
+
+
+def test_paper_figures_and_order() -> None:
+    """The paper's figures as numbers (a bound's number, N/A never), and which of two is higher."""
+    assert table1.paper_figure("-6.7") == -6.7 and table1.paper_figure(">3492") == 3492.0
+    assert table1.paper_figure("N/A") == float("inf") > table1.paper_figure(">30000")
+    assert table1.order_cell(2.0, 1.0, ("a", "b")) == "a" and table1.order_cell(-7.0, -6.0, ("a", "b")) == "b"
+    assert table1.order_cell(1.0, 1.0, ("a", "b")) == "tie"
 
 
 def test_pairs_won() -> None:
