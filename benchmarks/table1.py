@@ -157,6 +157,17 @@ ZOO_BASELINE_NOTES = {
     "https://github.com/DLR-RM/rl-baselines3-zoo/issues/376), five seeds of the same entry on Hopper-v3 rise to about "
     "1000, fall under 100 and come back, again and again",
 }
+#: Notes on a task whose v5 differs from their v3 more than in details, for both baselines' rows of it.
+ZOO_TASK_NOTES = {
+    "Ant-v5": "Ant-v5 is not the Ant-v3 of their agents. v3 ran on mujoco-py, which from MuJoCo 2.0 on left the "
+    "contact forces (cfrc_ext) at zero, as the model has no force sensor (https://github.com/openai/gym/issues/1541; "
+    "Gymnasium's MuJoCo envs now call mj_rnePostConstraint to compute them): on a MuJoCo 2.x install, which a run of "
+    "late 2021 most likely had (the file names no version), v3's contact cost was zero and its 84 contact entries of "
+    "the observation zeros. v5 computes them: its reward charges the contact cost and its observation holds 78 "
+    "contact forces (Gymnasium's version history of Ant). How much of the gap this explains was not measured here",
+}
+#: The notes that add the range of our runs' training-episode lengths (a baseline whose episodes collapse).
+LENGTH_NOTES = {("ppo", "Hopper-v5")}
 #: The window of env steps over which :func:`episode_length_range` averages a run's training episodes.
 LENGTH_WINDOW = 100_000
 
@@ -929,7 +940,7 @@ def zoo_baselines_markdown(rows: list[dict[str, Any]], results: list[dict[str, A
             found = ZOO_BENCHMARK.get((method, f"{name}-v3"))
             mark = ""
             if found and (method, env) in ZOO_BASELINE_NOTES:
-                ranges = [
+                ranges = (method, env) in LENGTH_NOTES and [
                     f"seed {r['seed']} from {span[0]:.0f} to {span[1]:.0f}"
                     for r in sorted(results, key=lambda r: r["seed"])
                     if r["env"] == env and method_of(r) == method and (span := episode_length_range(r)) and span[0] < span[1]
@@ -943,6 +954,11 @@ def zoo_baselines_markdown(rows: list[dict[str, Any]], results: list[dict[str, A
                 )
                 notes.append(f"{method.upper()} on {name}: {ZOO_BASELINE_NOTES[(method, env)]}{ours}")
                 mark = f" [{len(notes)}]"
+            if found and env in ZOO_TASK_NOTES:
+                text = f"{name}: {ZOO_TASK_NOTES[env]}"
+                if text not in notes:  # one note for both baselines' rows
+                    notes.append(text)
+                mark += f" [{notes.index(text) + 1}]"
             cells.append(f"{found[0]:.1f} ± {found[1]:.1f}{mark}" if found else "-")
         lines.append(f"| {env} | " + " | ".join(cells) + " |")
     commits = ", ".join(f"{m.upper()}'s in {c} ({d})" for m, (c, d) in ZOO_BASELINE_COMMITS.items())
@@ -960,7 +976,13 @@ def zoo_baselines_markdown(rows: list[dict[str, Any]], results: list[dict[str, A
         + " Their tasks are the v3 versions (mujoco-py), ours v5, whose rewards and observations differ from v3's in "
         "details (Gymnasium's version history of each task lists them); neither Reacher (only ReacherBulletEnv) "
         "nor Humanoid has a row for TRPO or PPO. "
-        "A cell of ours well below theirs says that the baseline, as run here, is weaker than rl-zoo3 found it.",
+        "Where the tasks differ in details only, a cell of ours well below theirs says that the baseline, as run "
+        "here, is weaker than rl-zoo3 found it"
+        + (
+            f" (on {', '.join(env.split('-v')[0] for env in ZOO_TASK_NOTES)} the task differs more: see its note)."
+            if ZOO_TASK_NOTES
+            else "."
+        ),
     ]
     lines += ["", *(f"[{i}] {text}." for i, text in enumerate(notes, 1))] if notes else []
     return "\n".join(lines)

@@ -290,12 +290,15 @@ def test_zoo_baselines_table() -> None:
     assert table1.episode_length_range(run) == (10.0, 1000.0) and table1.episode_length_range({}) is None
     table = table1.zoo_baselines_markdown(rows, [run, swimmer])
     lines = {line.split(" | ")[0]: [cell.strip() for cell in line.split("|")[2:-1]] for line in table.splitlines()}
-    assert lines["| Hopper-v5"] == ["pending", "3618.4 ± 356.8", "650.0 ± 70.7 (1050.0 ± 70.7)", "2410.4 ± 10.0 [1]"]
-    assert lines["| Swimmer-v5"] == ["pending", "365.7 ± 2.1", "300.0 (320.0)", "281.6 ± 9.7 [2]"]
+    assert lines["| Hopper-v5"] == ["pending", "3618.4 ± 356.8", "650.0 ± 70.7 (1050.0 ± 70.7)", "2410.4 ± 10.0 [2]"]
+    assert lines["| Swimmer-v5"] == ["pending", "365.7 ± 2.1", "300.0 (320.0)", "281.6 ± 9.7 [3]"]
+    # the note on the task (Ant-v5 against their Ant-v3) marks both baselines' rows and is printed once
+    assert lines["| Ant-v5"] == ["pending", "4982.3 ± 663.8 [1]", "pending", "1327.2 ± 451.6 [1]"]
+    assert "[1] Ant: Ant-v5 is not the Ant-v3 of their agents." in table and table.count("not the Ant-v3") == 1
     assert lines["| Reacher-v5"] == ["pending", "-", "pending", "-"]  # benchmark.md has no MuJoCo Reacher row
-    assert "[1] PPO on Hopper: the row is one seed" in table  # the notes in the order of the table
+    assert "[2] PPO on Hopper: the row is one seed" in table  # the notes in the order of the table
     assert "100k steps ranged, seed 0 from 10 to 1000)." in table and table.count("ranged") == 1
-    assert "[2] PPO on Swimmer: its agent ran PPO's MuJoCo defaults" in table
+    assert "[3] PPO on Swimmer: its agent ran PPO's MuJoCo defaults" in table
     # every row the table cites is one of benchmark.md's, on a domain of the grid
     for algo, env in table1.ZOO_BENCHMARK:
         assert env.replace("-v3", "-v5") in table1.DOMAINS and algo in ("td3", "sac", *table1.ZOO_BASELINE_COMMITS)
