@@ -602,7 +602,7 @@ def paper_order_summary(paper_higher: list[str], agreements: dict[str, list[tupl
         domains = "domain" if len(compared) == 1 else "domains"
         text += (
             f"Ours at {STEPS:,} steps, {LABELS[method]} against TRPO (mean over the seeds): the paper's order on "
-            f"{len(same)} of the {len(compared)} {domains} with runs of both ({', '.join(same) or 'none'})"
+            f"{len(same)} of {len(compared)} {domains} with runs of both ({', '.join(same) or 'none'})"
             + (f", not on {', '.join(other)}. " if other else ". ")
         )
     if not agreements:

@@ -167,7 +167,7 @@ def test_report(report: Path) -> None:
     )
     assert "| Reacher-v5 | -6.0 / -6.7 | TR-c-Q-Prop | QProp | pending | pending | pending | pending |" in text
     assert "above TRPO's on 5 of 7 domains (Reacher, Hopper, HalfCheetah, Walker2d, Humanoid)" in text
-    assert "the paper's order on 1 of the 1 domain with runs of both (Hopper). The paper's figures" in text
+    assert "the paper's order on 1 of 1 domain with runs of both (Hopper). The paper's figures" in text
     assert "Ours at 1,000 steps, max average return (mean ± std): QProp pending, TRPO pending, PPO pending" in text
     # The cost's machine line names each machine once, with its count of runs (the 7 runs share one machine).
     assert "; machine: test, 2 cores, test (7 runs). Each run" in text
