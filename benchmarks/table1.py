@@ -85,6 +85,13 @@ METHODS = ["qprop", "trpo", "ppo", "qprop-paper-code"]
 PLAN = [(["qprop", "trpo", "ppo"], LAUNCH_ENVS), (["qprop-paper-code"], ["HalfCheetah-v5", "Humanoid-v5"])]
 #: The domains of the qprop-paper-code line (the two of the paper's Figure 3).
 PAPER_CODE_ENVS = PLAN[1][1]
+
+
+def runs_on(method: str, env: str) -> bool:
+    """:return: whether the grid (:data:`PLAN`) runs ``method`` on ``env``"""
+    return any(method in methods and env in envs for methods, envs in PLAN)
+
+
 #: The methods of the aggregate (the plan's first command): qprop-paper-code, on two domains only, is outside it by
 #: design.
 AGGREGATE_METHODS = PLAN[0][0]
@@ -166,8 +173,6 @@ ZOO_TASK_NOTES = {
     "the observation zeros. v5 computes them: its reward charges the contact cost and its observation holds 78 "
     "contact forces (Gymnasium's version history of Ant). How much of the gap this explains was not measured here",
 }
-#: The notes that add the range of our runs' training-episode lengths (a baseline whose episodes collapse).
-LENGTH_NOTES = {("ppo", "Hopper-v5")}
 #: The window of env steps over which :func:`episode_length_range` averages a run's training episodes.
 LENGTH_WINDOW = 100_000
 
@@ -378,7 +383,7 @@ def table1_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -
                 cell = threshold_cell(runs)
                 seeds = f"{len(runs)} ({', '.join(str(row['seed']) for row in runs)})"
                 lines.append(f"| {env} | {threshold} | ours: {method} | {seeds} | {max_return} | {cell} |")
-            elif method != "qprop-paper-code" or env in PAPER_CODE_ENVS:
+            elif runs_on(method, env):
                 lines.append(f"| {env} | {threshold} | ours: {method} | 0 | pending | pending |")
         for column, (max_return, episodes) in paper.items():
             episodes_text = episodes if episodes == "N/A" else f"{episodes} episodes"
@@ -508,8 +513,8 @@ def order_cell(first: float, second: float, names: tuple[str, str]) -> str:
     return names[0] if first > second else names[1] if second > first else "tie"
 
 
-#: The lines of ours set against the paper's TR-c-Q-Prop, each against our TRPO: (method, domains or None for all).
-PAPER_ORDER_LINES = [("qprop", None), ("qprop-paper-code", PAPER_CODE_ENVS)]
+#: The lines of ours set against the paper's TR-c-Q-Prop, each against our TRPO on the domains it runs on.
+PAPER_ORDER_LINES = ["qprop", "qprop-paper-code"]
 
 
 def paper_order_markdown(rows: list[dict[str, Any]]) -> str:
@@ -536,8 +541,8 @@ def paper_order_markdown(rows: list[dict[str, Any]]) -> str:
         sooner = order_cell(-paper_figure(q_episodes), -paper_figure(t_episodes), ("TR-c-Q-Prop", "TRPO"))
         if paper_order == "TR-c-Q-Prop":
             paper_higher.append(env)
-        for method, envs in PAPER_ORDER_LINES:
-            if envs is not None and env not in envs:
+        for method in PAPER_ORDER_LINES:
+            if not runs_on(method, env):
                 continue
             ours, theirs = groups.get((env, method), []), groups.get((env, "trpo"), [])
             crossed = ", ".join(
@@ -580,7 +585,7 @@ def headline_markdown(groups: dict[tuple[str, str], list[dict[str, Any]]]) -> st
         if runs:
             seeds = "1 seed" if len(runs) == 1 else f"{len(runs)} seeds"
             ours.append(f"{LABELS[method]} {mean_std([row['max_return'] for row in runs])} ({seeds})")
-        elif method != "qprop-paper-code" or HEADLINE_ENV in PAPER_CODE_ENVS:
+        elif runs_on(method, HEADLINE_ENV):
             ours.append(f"{LABELS[method]} pending")
     return (
         f"The headline, {name}: in the paper TR-c-Q-Prop's max average return is above {q_max.lstrip('>')} against "
@@ -635,7 +640,7 @@ def comparisons_compact_markdown(rows: list[dict[str, Any]]) -> str:
         cells = []
         for method, baseline in COMPARISONS:
             comparison = comparisons.get((env, method, baseline))
-            if "qprop-paper-code" in (method, baseline) and env not in PAPER_CODE_ENVS:
+            if not (runs_on(method, env) and runs_on(baseline, env)):
                 cells.append("-")
             elif comparison is None:
                 cells.append("pending")
@@ -940,7 +945,7 @@ def zoo_baselines_markdown(rows: list[dict[str, Any]], results: list[dict[str, A
             found = ZOO_BENCHMARK.get((method, f"{name}-v3"))
             mark = ""
             if found and (method, env) in ZOO_BASELINE_NOTES:
-                ranges = (method, env) in LENGTH_NOTES and [
+                ranges = [
                     f"seed {r['seed']} from {span[0]:.0f} to {span[1]:.0f}"
                     for r in sorted(results, key=lambda r: r["seed"])
                     if r["env"] == env and method_of(r) == method and (span := episode_length_range(r)) and span[0] < span[1]
