@@ -531,16 +531,11 @@ def paper_order_markdown(rows: list[dict[str, Any]]) -> str:
         "|---|---:|---|---|---:|---|---|---:|---:|---|---|",
     ]
     comparisons = domain_comparisons(rows)
-    agreements: dict[str, list[tuple[str, bool]]] = defaultdict(list)
-    paper_higher = []
     for env in LAUNCH_ENVS:
-        name = env.split("-v")[0]
-        _, paper = PAPER_TABLE1[name]
+        _, paper = PAPER_TABLE1[env.split("-v")[0]]
         (q_max, q_episodes), (t_max, t_episodes) = paper["TR-c-Q-Prop"], paper["TRPO"]
-        paper_order = order_cell(paper_figure(q_max), paper_figure(t_max), ("TR-c-Q-Prop", "TRPO"))
+        paper_order = paper_max_order(env)
         sooner = order_cell(-paper_figure(q_episodes), -paper_figure(t_episodes), ("TR-c-Q-Prop", "TRPO"))
-        if paper_order == "TR-c-Q-Prop":
-            paper_higher.append(env)
         for method in PAPER_ORDER_LINES:
             if not runs_on(method, env):
                 continue
@@ -550,23 +545,62 @@ def paper_order_markdown(rows: list[dict[str, Any]]) -> str:
                 for label, runs in ((LABELS[method], ours), ("TRPO", theirs))
                 if runs
             )
-            if ours and theirs:
-                ours_max = float(np.mean([row["max_return"] for row in ours]))
-                trpo_max = float(np.mean([row["max_return"] for row in theirs]))
-                maxima = f"{ours_max:.1f} / {trpo_max:.1f} ({len(ours)} x {len(theirs)})"
-                order = order_cell(ours_max, trpo_max, (LABELS[method], "TRPO"))
-                same = [order == LABELS[method], order == "tie"] == [paper_order == "TR-c-Q-Prop", paper_order == "tie"]
-                agreements[method].append((env, same))
-                as_paper = "yes" if same else "no"
+            order = line_order(groups, env, method)
+            if order is not None:
+                maxima = f"{order.line_max:.1f} / {order.trpo_max:.1f} ({len(ours)} x {len(theirs)})"
+                higher, as_paper = order.higher, "yes" if order.as_paper else "no"
                 share = share_cell(comparisons[env, method, "trpo"].shares["max_return"])
             else:
-                maxima, order, as_paper, share = "pending", "pending", "pending", "pending"
+                maxima, higher, as_paper, share = "pending", "pending", "pending", "pending"
             lines.append(
-                f"| {env} | {q_max} / {t_max} | {paper_order} | {LABELS[method]} | {maxima} | {order} | {as_paper} "
+                f"| {env} | {q_max} / {t_max} | {paper_order} | {LABELS[method]} | {maxima} | {higher} | {as_paper} "
                 f"| {share} | {q_episodes} / {t_episodes} | {sooner} | {crossed or 'pending'} |"
             )
-    lines += ["", paper_order_summary(paper_higher, agreements), "", headline_markdown(groups)]
+    paper_higher = [env for env in LAUNCH_ENVS if paper_max_order(env) == "TR-c-Q-Prop"]
+    lines += ["", paper_order_summary(paper_higher, paper_order_agreements(groups)), "", headline_markdown(groups)]
     return "\n".join(lines)
+
+
+def paper_max_order(env: str) -> str:
+    """:return: which of the paper's TR-c-Q-Prop and TRPO has the higher max average return on ``env`` (or "tie")"""
+    _, paper = PAPER_TABLE1[env.split("-v")[0]]
+    return order_cell(paper_figure(paper["TR-c-Q-Prop"][0]), paper_figure(paper["TRPO"][0]), ("TR-c-Q-Prop", "TRPO"))
+
+
+@dataclass(frozen=True)
+class LineOrder:
+    """A line of ours against our TRPO on one domain, by the mean over the seeds of the max average return."""
+
+    line_max: float
+    trpo_max: float
+    #: the line's label (:data:`LABELS`), "TRPO" or "tie"
+    higher: str
+    #: whether the order is the paper's order of TR-c-Q-Prop and TRPO on the domain
+    as_paper: bool
+
+
+def line_order(groups: dict[tuple[str, str], list[dict[str, Any]]], env: str, method: str) -> LineOrder | None:
+    """:return: ``method`` against TRPO on ``env`` by the mean max return, None where either has no finished run"""
+    ours, theirs = groups.get((env, method), []), groups.get((env, "trpo"), [])
+    if not ours or not theirs:
+        return None
+    line_max = float(np.mean([row["max_return"] for row in ours]))
+    trpo_max = float(np.mean([row["max_return"] for row in theirs]))
+    higher = order_cell(line_max, trpo_max, (LABELS[method], "TRPO"))
+    paper = paper_max_order(env)
+    as_paper = [higher == LABELS[method], higher == "tie"] == [paper == "TR-c-Q-Prop", paper == "tie"]
+    return LineOrder(line_max, trpo_max, higher, as_paper)
+
+
+def paper_order_agreements(groups: dict[tuple[str, str], list[dict[str, Any]]]) -> dict[str, list[tuple[str, bool]]]:
+    """:return: by line of :data:`PAPER_ORDER_LINES`, (domain, whether its order is the paper's) where both have runs"""
+    agreements: dict[str, list[tuple[str, bool]]] = defaultdict(list)
+    for env in LAUNCH_ENVS:
+        for method in PAPER_ORDER_LINES:
+            order = line_order(groups, env, method) if runs_on(method, env) else None
+            if order is not None:
+                agreements[method].append((env, order.as_paper))
+    return agreements
 
 
 #: The paper's headline domain: its abstract's and its Table 1's largest gain of Q-Prop over TRPO.
