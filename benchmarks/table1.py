@@ -10,7 +10,9 @@ One command, from the repository root::
 reads the record folders (``--records``, several merged: each run once, a run with different results in two of them
 refused; default ``docs/benchmarks/table1/runs``) and writes:
 
-- ``docs/benchmarks/table1.md`` (``--report``): the grid and its progress (done, running, pending, in launch order,
+- ``docs/benchmarks/table1.md`` (``--report``): the verdict (:func:`verdict_markdown`: where QProp wins and where
+  it loses, per domain and pooled, what its control variate did, whether the paper's Table 1 holds), the grid and its
+  progress (done, running, pending, in launch order,
   with the measured throughput and the core-hours left), the exact environment, the baselines' settings (each YAML
   entry's provenance, tuned or not, from its comment), Table 1's layout per domain (max
   average return and steps to the paper's threshold) beside the paper's own figures, the mean of the evaluation curve
@@ -23,7 +25,7 @@ refused; default ``docs/benchmarks/table1/runs``) and writes:
   timesteps, max_return, final_return, curve_mean, steps_to_threshold, wall_s``), ``aggregate.json``,
   ``curves.png`` (the seven domains) and ``performance_profiles.png``;
 - in place, the tables that the README marks (``--page``, see :func:`benchmarks.analyze.fill_page` and
-  :func:`fill_comparisons`): its Results section's Table 1 figures and the shares of seed pairs won, ``pending`` in
+  :func:`fill_blocks`): its Results section's Table 1 figures, the shares of seed pairs won and the verdict, ``pending`` in
   the cells whose runs have not finished.
 
 The numbers are those of ``benchmarks.analyze`` (:func:`analyze.seed_stats`: max return, final return = the mean of
@@ -655,8 +657,207 @@ def paper_order_summary(paper_higher: list[str], agreements: dict[str, list[tupl
     )
 
 
-#: A block of a page that :func:`fill_comparisons` fills: ``<!-- table1: comparisons -->``, the table, ``<!-- /table1 -->``.
-PAGE_COMPARISONS = re.compile(r"(?P<open><!-- table1: comparisons -->\n)(?P<body>.*?)(?P<close><!-- /table1 -->)", re.S)
+#: The comparisons the verdict states, in its order, as (method, baseline) of :data:`COMPARISONS`.
+VERDICT_COMPARISONS = [("qprop", "trpo"), ("qprop", "ppo"), ("qprop-paper-code", "trpo"), ("qprop-paper-code", "qprop")]
+#: The per-run number by which the verdict orders two methods on a domain: the sample-efficiency number.
+VERDICT_SCORE = "curve_mean"
+#: The lines as the verdict's sentences name them.
+PROSE = {**LABELS, "qprop-paper-code": "QProp with the paper's code behaviour"}
+#: What the verdict says of a line where it first names it.
+PROSE_NOTES = {"qprop-paper-code": " (biased: the original code's scaling and critic order, conservative eta)"}
+#: The verdict calls a control variate inert where it leaves at least this share of the advantage's variance.
+INERT_RATIO = 0.99
+
+
+def short(env: str) -> str:
+    """:return: a domain's name without its version, ``Hopper`` for ``Hopper-v5``"""
+    return env.split("-v")[0]
+
+
+def names_or_none(envs: list[str]) -> str:
+    """:return: the domains' short names joined, "none" for none"""
+    return ", ".join(short(env) for env in envs) or "none"
+
+
+def clear_orders(
+    comparisons: dict[tuple[str, str, str], Comparison], method: str, baseline: str, column: str = VERDICT_SCORE
+) -> tuple[list[str], list[str], list[tuple[str, float]], float]:
+    """
+    :return: of the domains with finished runs of ``method`` and ``baseline``, those where every seed of the method is
+        above every seed of the baseline on ``column`` (share of pairs 1.00), those where every one is below (0.00),
+        the others with their share, and the number of domains expected at 1.00 or 0.00 by chance alone where the two
+        do not differ: the sum over the domains of 2 / C(n + m, n) for n and m seeds
+    """
+    ahead, behind, unclear, expected = [], [], [], 0.0
+    for (env, first, second), comparison in comparisons.items():
+        share = comparison.shares[column]
+        if (first, second) != (method, baseline) or share is None:
+            continue
+        expected += 2 / comb(comparison.seeds + comparison.baseline_seeds, comparison.seeds)
+        if share == 1.0:
+            ahead.append(env)
+        elif share == 0.0:
+            behind.append(env)
+        else:
+            unclear.append((env, share))
+    return ahead, behind, unclear, expected
+
+
+def pooled_text(summary: dict[str, Any], method: str, baseline: str) -> str | None:
+    """
+    :return: the aggregate's probability of improvement of ``method`` over ``baseline`` (curve mean, final return)
+        and where its interval lies against 0.5, None where the aggregate has no such statistic
+    """
+    improvements = {(r["score"], r["method"], r["baseline"]): r for r in summary.get("probability_of_improvement", [])}
+    texts = []
+    for score, name in (("curve_mean", "the curve mean"), ("final_return", "the final return")):
+        record = improvements.get((score, method, baseline))
+        if record is None:
+            return None
+        side = "above" if record["ci_low"] > 0.5 else "below" if record["ci_high"] < 0.5 else "includes"
+        where = "its interval includes 0.5" if side == "includes" else f"its interval {side} 0.5"
+        texts.append(f"{analyze.interval_text(record)} on {name} ({where})")
+    envs, methods = len(summary["envs"]), summary["methods"]
+    runs = sorted({methods[method]["runs_per_env"], methods[baseline]["runs_per_env"]})
+    each = " or ".join(str(n) for n in runs)
+    return (
+        f"pooled over the {envs} {'domain' if envs == 1 else 'domains'} ({each} runs of each per domain), "
+        f"P({LABELS[method]} > {LABELS[baseline]}) " + ", ".join(texts)
+    )
+
+
+def control_variate_summary(results: list[dict[str, Any]], method: str = "qprop") -> str | None:
+    """
+    :return: the range over the domains of what ``method``'s control variate did (each domain's mean over its runs of
+        the run's mean variance ratio and corr(A_hat, A_bar)), and what an inert one means; None without its runs
+    """
+    ratios, correlations = {}, {}
+    for env in LAUNCH_ENVS:
+        runs = [r for r in results if r["env"] == env and method_of(r) == method]
+        ratio = [v for v in (analyze.run_diagnostic(r, "train/cv_variance_ratio") for r in runs) if v is not None]
+        corr = [v for v in (analyze.run_diagnostic(r, "train/corr_adv_taylor") for r in runs) if v is not None]
+        if ratio and corr:
+            ratios[env], correlations[env] = float(np.mean(ratio)), float(np.mean(corr))
+    if not ratios:
+        return None
+    lowest = min(ratios, key=ratios.__getitem__)
+    text = (
+        f"{PROSE[method]}'s control variate (the YAML's eta) left {min(ratios.values()):.3f} to "
+        f"{max(ratios.values()):.3f} of the advantage's variance (per domain, the mean over the runs of "
+        "Var(A_hat - eta A_bar) / Var(A_hat); 1 removes nothing, above 1 adds), with corr(A_hat, A_bar) "
+        f"{min(correlations.values()):.3f} to {max(correlations.values()):.3f}"
+    )
+    if ratios[lowest] >= INERT_RATIO:
+        return text + (
+            f": it removed under {1 - INERT_RATIO:.0%} of it on every domain with runs ({len(ratios)} of "
+            f"{len(LAUNCH_ENVS)}). So where QProp and TRPO differ, the critic's variance reduction is not the reason "
+            "(the estimator is unbiased and its learning signal's variance unchanged, so its gradient is TRPO's in "
+            "mean and, near enough, in noise): the difference lies elsewhere in the two implementations and their "
+            "settings."
+        )
+    return text + f"; it removed the most on {short(lowest)} ({1 - ratios[lowest]:.1%})."
+
+
+def verdict_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]], summary: dict[str, Any]) -> str:
+    """
+    :return: the verdict, generated from the runs that have finished: per comparison of :data:`VERDICT_COMPARISONS`,
+        the domains where one method is ahead of the other on every seed pair, behind on every one, and in no clear
+        order; the pooled probability of improvement; the best line per domain; what the control variate did; whether
+        the paper's Table 1 (its order, its headline) holds at 1M. It says how many of the grid's runs it rests on.
+    """
+    names = set(grid_names())
+    done = sum(f"{row['algo']}_{row['env']}_s{row['seed']}" in names for row in rows)
+    if done == len(names):
+        lead = f"From all {len(names)} runs of the grid (3 seeds per cell, {STEPS:,} steps each)."
+    else:
+        lead = (
+            f"From {done} of the grid's {len(names)} runs ({len(names) - done} pending: these sentences are generated "
+            "and change as they land)."
+        )
+    lead += (
+        " On a domain, a method is ahead of another where every seed of it has a higher mean of the evaluation curve "
+        "than every seed of the other (the share of seed pairs won is 1.00), behind where every one is lower (0.00), "
+        "and in no clear order otherwise (the share in brackets)."
+    )
+    comparisons = domain_comparisons(rows)
+    groups = groups_of(rows)
+    lines, noted = [lead, ""], set()
+    for method, baseline in VERDICT_COMPARISONS:
+        ahead, behind, unclear, expected = clear_orders(comparisons, method, baseline)
+        pending = [env for env in LAUNCH_ENVS if runs_on(method, env) and (env, method, baseline) not in comparisons]
+        if not (ahead or behind or unclear):
+            continue
+        compared = len(ahead) + len(behind) + len(unclear)
+        note = PROSE_NOTES.get(method, "") if method not in noted else ""
+        noted.add(method)
+        text = (
+            f"- **{PROSE[method]}{note} against {PROSE[baseline]}**: ahead on "
+            f"{names_or_none(ahead)}; behind on {names_or_none(behind)}"
+            + ("; no clear order on " + ", ".join(f"{short(env)} ({share:.2f})" for env, share in unclear) if unclear else "")
+            + (f"; pending on {names_or_none(pending)}" if pending else "")
+            + (
+                f" (by chance alone, where the two do not differ, {expected:.1f} of these {compared} domains would "
+                "show as ahead or behind)"
+                if compared > 1
+                else f" (by chance alone, where the two do not differ, it would show as ahead or behind with "
+                f"probability {expected:.2f})"
+            )
+        )
+        pooled = pooled_text(summary, method, baseline)
+        lines.append(text + (f"; {pooled}." if pooled else "."))
+    best = defaultdict(list)
+    for env in LAUNCH_ENVS:
+        means = {
+            method: float(np.mean([row[VERDICT_SCORE] for row in groups[env, method]]))
+            for method in AGGREGATE_METHODS
+            if groups.get((env, method)) and all(row[VERDICT_SCORE] is not None for row in groups[env, method])
+        }
+        if len(means) == len(AGGREGATE_METHODS):
+            best[max(means, key=means.__getitem__)].append(env)
+    if best:
+        lines.append(
+            "- **Highest mean of the evaluation curve** (mean over the seeds), per domain: "
+            + "; ".join(f"{PROSE[method]} on {names_or_none(best.get(method, []))}" for method in AGGREGATE_METHODS)
+            + "."
+        )
+    control = control_variate_summary(results)
+    if control:
+        lines.append(f"- **The control variate**: {control}")
+    agreements = paper_order_agreements(groups)
+    if agreements:
+        orders = []
+        for method, compared in agreements.items():
+            same = [env for env, agrees in compared if agrees]
+            other = [env for env, agrees in compared if not agrees]
+            domains = "domain" if len(compared) == 1 else "domains"
+            orders.append(
+                f"for {PROSE[method]} on {len(same)} of {len(compared)} {domains} ({names_or_none(same)}"
+                + (f"; not {names_or_none(other)})" if other else ")")
+            )
+        _, paper = PAPER_TABLE1[short(HEADLINE_ENV)]
+        q_max, t_max = paper["TR-c-Q-Prop"][0], paper["TRPO"][0]
+        headline = []
+        for method in PAPER_ORDER_LINES:
+            order = line_order(groups, HEADLINE_ENV, method)
+            if order is not None:
+                headline.append(
+                    f"{PROSE[method]}'s max return is {order.line_max / order.trpo_max:.2f} times TRPO's "
+                    f"({order.line_max:.0f} against {order.trpo_max:.0f})"
+                )
+            elif runs_on(method, HEADLINE_ENV):
+                headline.append(f"{PROSE[method]}: pending")
+        lines.append(
+            "- **The paper's Table 1 at 1M steps**: its order of TR-c-Q-Prop and TRPO by max average return holds "
+            + ", ".join(orders)
+            + f". Its headline, {short(HEADLINE_ENV)}, where TR-c-Q-Prop's max return is above "
+            f"{paper_figure(q_max) / paper_figure(t_max):.1f} times TRPO's in up to 30k episodes (of order 1e7 "
+            f"steps): at {STEPS:,} steps " + "; ".join(headline) + "."
+        )
+    return "\n".join(lines)
+
+
+#: A block of a page that :func:`fill_blocks` fills: ``<!-- table1: NAME -->``, its text, ``<!-- /table1 -->``.
+PAGE_BLOCK = re.compile(r"(?P<open><!-- table1: (?P<name>[a-z]+) -->\n)(?P<body>.*?)(?P<close><!-- /table1 -->)", re.S)
 
 
 def comparisons_compact_markdown(rows: list[dict[str, Any]]) -> str:
@@ -685,10 +886,17 @@ def comparisons_compact_markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def fill_comparisons(text: str, rows: list[dict[str, Any]]) -> str:
-    """:return: ``text`` with the blocks that :data:`PAGE_COMPARISONS` marks filled by :func:`comparisons_compact_markdown`"""
-    table = comparisons_compact_markdown(rows)
-    return PAGE_COMPARISONS.sub(lambda match: f"{match['open']}{table}\n{match['close']}", text)
+def fill_blocks(text: str, blocks: dict[str, str]) -> str:
+    """
+    :param blocks: by name, the text of the blocks of that name (the report's: ``comparisons``,
+        :func:`comparisons_compact_markdown`; ``verdict``, :func:`verdict_markdown`)
+    :return: ``text`` with each block that :data:`PAGE_BLOCK` marks filled with its text
+    :raises ValueError: a block whose name ``blocks`` does not have (before the page changes)
+    """
+    unknown = sorted({match["name"] for match in PAGE_BLOCK.finditer(text)} - set(blocks))
+    if unknown:
+        raise ValueError(f"unknown <!-- table1: NAME --> block(s) {', '.join(unknown)}; known: {', '.join(blocks)}")
+    return PAGE_BLOCK.sub(lambda match: f"{match['open']}{blocks[match['name']]}\n{match['close']}", text)
 
 
 #: Where in a run :func:`control_variate_markdown` reads the critic's diagnostics: its first and its last 200k steps.
@@ -1347,18 +1555,7 @@ def report(
     results, left_out = split_grid_runs([r for r in load_results(records) if r["env"] in DOMAINS])
     table_rows = [row for row in analyze.summarize(results) if row["env"] in DOMAINS]
     table_rows.sort(key=lambda row: (DOMAINS.index(row["env"]), method_sort_key(row["method"])))
-    # the pages' tables, before any file is written (a malformed one stops the report); cells not yet run: pending
     rows = run_rows(results)
-    filled = {
-        page: fill_comparisons(analyze.fill_page(page.read_text(), table_rows, missing="pending"), rows)
-        for page in pages or []
-    }
-    existing = [path for path in (throughput_records or []) if path.is_dir()]
-    other_results = [r for r in load_results(existing) if r["env"] in DOMAINS] if existing else []
-    out.mkdir(parents=True, exist_ok=True)
-    written = [out / "summary.csv", out / "aggregate.json", out / "curves.png"]
-    write_summary(rows, out / "summary.csv")
-    plot_curves(results, out / "curves.png")
     references = random_references(out / "random_scores.json")
     present = {(row["env"], row["algo"]) for row in rows}
     # the aggregate: qprop, trpo and ppo on the domains where all three have finished runs
@@ -1375,6 +1572,18 @@ def report(
     for env, info in summary.get("normalisation", {}).items():
         if env in references:
             info["source"] = "random policy (random_scores.json) / the paper's threshold"
+    verdict = verdict_markdown(rows, results, summary)
+    # the pages' blocks, before any file is written (a malformed one stops the report); cells not yet run: pending
+    blocks = {"comparisons": comparisons_compact_markdown(rows), "verdict": verdict}
+    filled = {
+        page: fill_blocks(analyze.fill_page(page.read_text(), table_rows, missing="pending"), blocks) for page in pages or []
+    }
+    existing = [path for path in (throughput_records or []) if path.is_dir()]
+    other_results = [r for r in load_results(existing) if r["env"] in DOMAINS] if existing else []
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / "summary.csv", out / "aggregate.json", out / "curves.png"]
+    write_summary(rows, out / "summary.csv")
+    plot_curves(results, out / "curves.png")
     (out / "aggregate.json").write_text(json.dumps(summary, indent=1) + "\n")
     if performance_profiles(summary, out / "performance_profiles.png", reps):
         written.append(out / "performance_profiles.png")
@@ -1392,6 +1601,10 @@ def report(
         f"[aggregate.json]({link}/aggregate.json), "
         f"[curves.png]({link}/curves.png), [performance_profiles.png]({link}/performance_profiles.png), "
         f"[random_scores.json]({link}/random_scores.json).",
+        "",
+        "## Where QProp wins and where it loses",
+        "",
+        verdict,
         "",
         "## Plan and progress",
         "",
@@ -1527,7 +1740,8 @@ def main(argv: list[str] | None = None) -> int:
         default=[ROOT / "README.md"],
         metavar="PAGE",
         help='markdown pages whose tables marked <!-- analyze: COLUMN envs=ENV,... [digits=N] METHOD="LABEL" ... --> '
-        "... <!-- /analyze --> (and <!-- table1: comparisons --> ... <!-- /table1 -->, the shares of seed pairs won) "
+        "... <!-- /analyze --> (and <!-- table1: comparisons|verdict --> ... <!-- /table1 -->: the shares of seed pairs won, "
+        "the verdict) "
         "to fill in place from the grid's runs, 'pending' where a cell has none yet (default: the README's; none with "
         "a bare --page)",
     )

@@ -65,6 +65,10 @@ README = """# Results
 <!-- table1: comparisons -->
 an old table
 <!-- /table1 -->
+
+<!-- table1: verdict -->
+an old verdict
+<!-- /table1 -->
 """
 
 
@@ -152,6 +156,20 @@ def test_report(report: Path) -> None:
     assert "| Domain | QProp > TRPO | QProp > PPO | QProp, paper's code > QProp |" in readme and "an old" not in readme
     assert "| Hopper-v5 | 0.50 / 1.00 (2 x 2) | 1.00 / 1.00 (2 x 1) | - | - |" in readme
     assert "| Reacher-v5 | pending | pending | - | - |" in readme
+    # The verdict, in the report and in the README: on the curve mean (QProp 1755, 1875; TRPO 1000, 1999; PPO 450)
+    # QProp is in no clear order with TRPO (0.50) and ahead of PPO on Hopper, the one domain with runs of both.
+    assert "an old verdict" not in readme and "## Where QProp wins and where it loses" in text
+    verdict = text.split("## Where QProp wins and where it loses")[1].split("## Plan and progress")[0].strip()
+    assert verdict in readme
+    assert verdict.startswith("From 7 of the grid's 69 runs (62 pending")
+    assert "- **QProp against TRPO**: ahead on none; behind on none; no clear order on Hopper (0.50); pending on " in verdict
+    assert "- **QProp against PPO**: ahead on Hopper; behind on none; pending on Reacher, Swimmer," in verdict
+    assert "show as ahead or behind with probability 0.67); pooled over the 1 domain (1 or 2 runs" in verdict  # 2 / C(3, 2)
+    assert "per domain: QProp on Hopper; TRPO on none; PPO on none." in verdict  # Reacher waits for QProp
+    assert "paper's code behaviour" not in verdict.split("- **The paper's Table 1")[0]  # no run of that line yet
+    assert "holds for QProp on 1 of 1 domain (Hopper)." in verdict
+    assert "QProp: pending; QProp with the paper's code behaviour: pending." in verdict
+    assert "control variate" not in verdict  # the synthetic runs log no diagnostics
     assert "| HalfCheetah-v5 | pending | pending | pending | pending |" in readme
     # Per domain, the share of seed pairs won: QProp's two Hopper seeds above TRPO's and PPO's on the final and the max
     # return; on the curve mean (QProp 1755, 1875; TRPO 1000, 1999) both above TRPO's seed 0 only. No comparison on
@@ -218,6 +236,55 @@ def test_paper_figures_and_order() -> None:
     assert table1.paper_figure("N/A") == float("inf") > table1.paper_figure(">30000")
     assert table1.order_cell(2.0, 1.0, ("a", "b")) == "a" and table1.order_cell(-7.0, -6.0, ("a", "b")) == "b"
     assert table1.order_cell(1.0, 1.0, ("a", "b")) == "tie"
+
+
+def test_verdict_parts(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The verdict's parts: domains ahead, behind and unclear, the pooled text, the control variate's summary."""
+    comparisons = {
+        ("Hopper-v5", "qprop", "trpo"): table1.Comparison(3, 3, {"curve_mean": 1.0}),
+        ("Ant-v5", "qprop", "trpo"): table1.Comparison(3, 2, {"curve_mean": 0.0}),
+        ("Swimmer-v5", "qprop", "trpo"): table1.Comparison(1, 1, {"curve_mean": 0.5}),
+        ("Reacher-v5", "qprop", "trpo"): table1.Comparison(1, 1, {"curve_mean": None}),  # a run that stops early
+        ("Hopper-v5", "qprop", "ppo"): table1.Comparison(3, 3, {"curve_mean": 0.0}),  # another comparison
+    }
+    ahead, behind, unclear, expected = table1.clear_orders(comparisons, "qprop", "trpo")
+    assert (ahead, behind, unclear) == (["Hopper-v5"], ["Ant-v5"], [("Swimmer-v5", 0.5)])
+    assert expected == pytest.approx(2 / 20 + 2 / 10 + 2 / 2)
+    record = {"estimate": 0.6, "ci_low": 0.51, "ci_high": 0.7}
+    summary = {
+        "envs": ["Hopper-v5", "Ant-v5"],
+        "methods": {"qprop": {"runs_per_env": 3}, "trpo": {"runs_per_env": 2}},
+        "probability_of_improvement": [
+            {"score": "curve_mean", "method": "qprop", "baseline": "trpo", **record},
+            {"score": "final_return", "method": "qprop", "baseline": "trpo", **record, "ci_low": 0.4},
+        ],
+    }
+    assert table1.pooled_text(summary, "qprop", "trpo") == (
+        "pooled over the 2 domains (2 or 3 runs of each per domain), P(QProp > TRPO) 0.600 [0.510, 0.700] on the curve "
+        "mean (its interval above 0.5), 0.600 [0.400, 0.700] on the final return (its interval includes 0.5)"
+    )
+    assert table1.pooled_text(summary, "qprop", "ppo") is None
+    runs = []
+    for env, ratio in (("Hopper-v5", [1.0, 0.998]), ("Ant-v5", [1.002, 1.004])):
+        run = make_record("qprop", "Hopper-v5", 0)
+        run.update(env=env, train_log={"train/cv_variance_ratio": ratio, "train/corr_adv_taylor": [0.01, 0.03]})
+        runs.append(run)
+    inert = table1.control_variate_summary(runs)
+    assert inert is not None and "left 0.999 to 1.003 of the advantage's variance" in inert
+    assert "corr(A_hat, A_bar) 0.020 to 0.020" in inert and "under 1% of it on every domain with runs (2 of 7)" in inert
+    runs[1]["train_log"]["train/cv_variance_ratio"] = [0.5, 0.7]
+    active = table1.control_variate_summary(runs)
+    assert active is not None and active.endswith("; it removed the most on Ant (40.0%).") and "not the reason" not in active
+    assert table1.control_variate_summary([make_record("trpo", "Hopper-v5", 0)]) is None
+
+
+def test_fill_blocks() -> None:
+    """Each marked block gets its text; a block of an unknown name stops the fill."""
+    page = "a\n<!-- table1: verdict -->\nold\n<!-- /table1 -->\nb\n<!-- table1: comparisons -->\n<!-- /table1 -->\n"
+    filled = table1.fill_blocks(page, {"verdict": "V", "comparisons": "C"})
+    assert filled == "a\n<!-- table1: verdict -->\nV\n<!-- /table1 -->\nb\n<!-- table1: comparisons -->\nC\n<!-- /table1 -->\n"
+    with pytest.raises(ValueError, match=r"unknown <!-- table1: NAME --> block\(s\) verdict; known: comparisons"):
+        table1.fill_blocks(page, {"comparisons": "C"})
 
 
 def test_pairs_won() -> None:
