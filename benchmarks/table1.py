@@ -1534,6 +1534,29 @@ def sharding_markdown() -> str:
     )
 
 
+def load_grid(
+    records: list[Path],
+) -> tuple[list[dict[str, Any]], list[tuple[str, str]], list[dict[str, Any]], list[dict[str, Any]]]:
+    """
+    :param records: record folders (or results folders) of the runs, merged by :func:`benchmarks.common.load_results`
+    :return: the grid's runs (of :data:`DOMAINS`, by :func:`split_grid_runs`), the runs it left out with the reason,
+        analyze.py's table rows (per domain and method, in the paper's order) and the run rows (:func:`run_rows`)
+    """
+    results, left_out = split_grid_runs([r for r in load_results(records) if r["env"] in DOMAINS])
+    table_rows = [row for row in analyze.summarize(results) if row["env"] in DOMAINS]
+    table_rows.sort(key=lambda row: (DOMAINS.index(row["env"]), method_sort_key(row["method"])))
+    return results, left_out, table_rows, run_rows(results)
+
+
+def fill_page(text: str, table_rows: list[dict[str, Any]], rows: list[dict[str, Any]], verdict: str) -> str:
+    """
+    :return: a page's text with its marked blocks filled: analyze.py's tables (:func:`benchmarks.analyze.fill_page`,
+        "pending" in the cells not yet run), the shares of seed pairs won and the verdict (:func:`fill_blocks`)
+    """
+    blocks = {"comparisons": comparisons_compact_markdown(rows), "verdict": verdict}
+    return fill_blocks(analyze.fill_page(text, table_rows, missing="pending"), blocks)
+
+
 def report(
     records: list[Path],
     report_path: Path,
@@ -1552,10 +1575,7 @@ def report(
         :func:`progress_markdown`); those that do not exist are skipped
     :return: the written files
     """
-    results, left_out = split_grid_runs([r for r in load_results(records) if r["env"] in DOMAINS])
-    table_rows = [row for row in analyze.summarize(results) if row["env"] in DOMAINS]
-    table_rows.sort(key=lambda row: (DOMAINS.index(row["env"]), method_sort_key(row["method"])))
-    rows = run_rows(results)
+    results, left_out, table_rows, rows = load_grid(records)
     references = random_references(out / "random_scores.json")
     present = {(row["env"], row["algo"]) for row in rows}
     # the aggregate: qprop, trpo and ppo on the domains where all three have finished runs
@@ -1574,10 +1594,7 @@ def report(
             info["source"] = "random policy (random_scores.json) / the paper's threshold"
     verdict = verdict_markdown(rows, results, summary)
     # the pages' blocks, before any file is written (a malformed one stops the report); cells not yet run: pending
-    blocks = {"comparisons": comparisons_compact_markdown(rows), "verdict": verdict}
-    filled = {
-        page: fill_blocks(analyze.fill_page(page.read_text(), table_rows, missing="pending"), blocks) for page in pages or []
-    }
+    filled = {page: fill_page(page.read_text(), table_rows, rows, verdict) for page in pages or []}
     existing = [path for path in (throughput_records or []) if path.is_dir()]
     other_results = [r for r in load_results(existing) if r["env"] in DOMAINS] if existing else []
     out.mkdir(parents=True, exist_ok=True)

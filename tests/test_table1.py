@@ -207,6 +207,24 @@ def test_report(report: Path) -> None:
     )
 
 
+def test_committed_pages_are_generated() -> None:
+    """
+    The README's Table 1 blocks and summary.csv are what the committed records give (none typed by hand, none stale):
+    refilled from docs/benchmarks/table1/runs, with the committed aggregate.json for the verdict's pooled figures
+    (its bootstrap is the report's), they come out unchanged; the report's verdict is the README's.
+    """
+    out = table1.DOCS / "table1"
+    results, _, table_rows, rows = table1.load_grid([out / "runs"])
+    verdict = table1.verdict_markdown(rows, results, json.loads((out / "aggregate.json").read_text()))
+    readme = (table1.ROOT / "README.md").read_text()
+    assert table1.fill_page(readme, table_rows, rows, verdict) == readme
+    assert f"<!-- table1: verdict -->\n{verdict}\n<!-- /table1 -->" in readme
+    assert f"## Where QProp wins and where it loses\n\n{verdict}\n\n" in (table1.DOCS / "table1.md").read_text()
+    with (out / "summary.csv").open() as file:
+        committed = list(csv.DictReader(file))
+    assert committed == [{key: "" if row[key] is None else str(row[key]) for key in table1.SUMMARY_FIELDS} for row in rows]
+
+
 def test_merge_refuses_conflicting_duplicates(tmp_path: Path) -> None:
     record = make_record("trpo", "Hopper-v5", 0)
     changed = {**record, "wall_time_s": 999.0}
