@@ -48,7 +48,7 @@ import sys
 from collections import Counter, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass
-from math import comb
+from math import comb, floor
 from pathlib import Path
 from typing import Any
 
@@ -87,6 +87,11 @@ METHODS = ["qprop", "trpo", "ppo", "qprop-paper-code"]
 PLAN = [(["qprop", "trpo", "ppo"], LAUNCH_ENVS), (["qprop-paper-code"], ["HalfCheetah-v5", "Humanoid-v5"])]
 #: The domains of the qprop-paper-code line (the two of the paper's Figure 3).
 PAPER_CODE_ENVS = PLAN[1][1]
+
+
+def short(env: str) -> str:
+    """:return: a domain's name without its version, ``Hopper`` for ``Hopper-v5``"""
+    return env.split("-v")[0]
 
 
 def runs_on(method: str, env: str) -> bool:
@@ -376,7 +381,7 @@ def table1_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]]) -
         "|---|---:|---|---:|---:|---|",
     ]
     for env in DOMAINS:
-        name = env.split("-v")[0]
+        name = short(env)
         threshold, paper = PAPER_TABLE1[name]
         for method in METHODS:
             runs = groups.get((env, method), [])
@@ -449,6 +454,8 @@ class Comparison:
     baseline_seeds: int
     #: by column of :data:`COMPARED`: :func:`pairs_won`, or None where a side has no value (a run that stops early)
     shares: dict[str, float | None]
+    #: by column of :data:`COMPARED`: the number of values of the method and of the baseline that the share counts
+    counts: dict[str, tuple[int, int]]
 
 
 def domain_comparisons(rows: list[dict[str, Any]]) -> dict[tuple[str, str, str], Comparison]:
@@ -460,12 +467,13 @@ def domain_comparisons(rows: list[dict[str, Any]]) -> dict[tuple[str, str, str],
             ours, theirs = groups.get((env, method), []), groups.get((env, baseline), [])
             if not ours or not theirs:
                 continue
-            shares = {}
+            shares, counts = {}, {}
             for column, _ in COMPARED:
                 x = [row[column] for row in ours if row[column] is not None]
                 y = [row[column] for row in theirs if row[column] is not None]
                 shares[column] = pairs_won(x, y) if x and y else None
-            comparisons[env, method, baseline] = Comparison(len(ours), len(theirs), shares)
+                counts[column] = (len(x), len(y))
+            comparisons[env, method, baseline] = Comparison(len(ours), len(theirs), shares, counts)
     return comparisons
 
 
@@ -534,7 +542,7 @@ def paper_order_markdown(rows: list[dict[str, Any]]) -> str:
     ]
     comparisons = domain_comparisons(rows)
     for env in LAUNCH_ENVS:
-        _, paper = PAPER_TABLE1[env.split("-v")[0]]
+        _, paper = PAPER_TABLE1[short(env)]
         (q_max, q_episodes), (t_max, t_episodes) = paper["TR-c-Q-Prop"], paper["TRPO"]
         paper_order = paper_max_order(env)
         sooner = order_cell(-paper_figure(q_episodes), -paper_figure(t_episodes), ("TR-c-Q-Prop", "TRPO"))
@@ -565,7 +573,7 @@ def paper_order_markdown(rows: list[dict[str, Any]]) -> str:
 
 def paper_max_order(env: str) -> str:
     """:return: which of the paper's TR-c-Q-Prop and TRPO has the higher max average return on ``env`` (or "tie")"""
-    _, paper = PAPER_TABLE1[env.split("-v")[0]]
+    _, paper = PAPER_TABLE1[short(env)]
     return order_cell(paper_figure(paper["TR-c-Q-Prop"][0]), paper_figure(paper["TRPO"][0]), ("TR-c-Q-Prop", "TRPO"))
 
 
@@ -609,12 +617,27 @@ def paper_order_agreements(groups: dict[tuple[str, str], list[dict[str, Any]]]) 
 HEADLINE_ENV = "Humanoid-v5"
 
 
+def names_or_none(envs: list[str]) -> str:
+    """:return: the domains' short names joined, "none" for none"""
+    return ", ".join(short(env) for env in envs) or "none"
+
+
+def paper_headline() -> tuple[str, str, float]:
+    """:return: the paper's max average returns of TR-c-Q-Prop and TRPO on :data:`HEADLINE_ENV`, as printed, and
+    the ratio of the two (a lower bound: TR-c-Q-Prop's is printed as ``>3492``)"""
+    _, paper = PAPER_TABLE1[short(HEADLINE_ENV)]
+    q_max, t_max = paper["TR-c-Q-Prop"][0], paper["TRPO"][0]
+    return q_max, t_max, paper_figure(q_max) / paper_figure(t_max)
+
+
+def at_least(ratio: float) -> str:
+    """:return: ``ratio`` rounded down to one decimal, so that "times it or more" stays true"""
+    return f"{floor(ratio * 10) / 10:.1f}"
+
+
 def headline_markdown(groups: dict[tuple[str, str], list[dict[str, Any]]]) -> str:
     """:return: the sentence on the headline domain: the paper's max returns beside ours, each line's mean over seeds"""
-    name = HEADLINE_ENV.split("-v")[0]
-    _, paper = PAPER_TABLE1[name]
-    (q_max, _), (t_max, _) = paper["TR-c-Q-Prop"], paper["TRPO"]
-    ratio = paper_figure(q_max) / paper_figure(t_max)
+    q_max, t_max, ratio = paper_headline()
     ours = []
     for method in METHODS:
         runs = groups.get((HEADLINE_ENV, method), [])
@@ -624,27 +647,31 @@ def headline_markdown(groups: dict[tuple[str, str], list[dict[str, Any]]]) -> st
         elif runs_on(method, HEADLINE_ENV):
             ours.append(f"{LABELS[method]} pending")
     return (
-        f"The headline, {name}: in the paper TR-c-Q-Prop's max average return is above {q_max.lstrip('>')} against "
-        f"TRPO's {t_max} ({ratio:.1f} times it or more), in up to 30k episodes (of order 1e7 steps). Ours at "
-        f"{STEPS:,} steps, max average return (mean ± std): " + ", ".join(ours) + "."
+        f"The headline, {short(HEADLINE_ENV)}: in the paper TR-c-Q-Prop's max average return is above "
+        f"{q_max.lstrip('>')} against TRPO's {t_max} ({at_least(ratio)} times it or more), in up to 30k episodes (of "
+        f"order 1e7 steps). Ours at {STEPS:,} steps, max average return (mean ± std): " + ", ".join(ours) + "."
     )
+
+
+def agreement_phrase(compared: list[tuple[str, bool]]) -> str:
+    """:return: of (domain, whether a line's order is the paper's), "N of M domains with runs of both (...), not on ...\""""
+    same = [env for env, agrees in compared if agrees]
+    other = [env for env, agrees in compared if not agrees]
+    domains = "domain" if len(compared) == 1 else "domains"
+    text = f"{len(same)} of {len(compared)} {domains} with runs of both ({names_or_none(same)})"
+    return text + (f", not on {names_or_none(other)}" if other else "")
 
 
 def paper_order_summary(paper_higher: list[str], agreements: dict[str, list[tuple[str, bool]]]) -> str:
     """:return: the sentences under :func:`paper_order_markdown`'s table: where the orders agree, and the caveats"""
-    names = ", ".join(env.split("-v")[0] for env in paper_higher)
     text = (
         f"In the paper's Table 1, TR-c-Q-Prop's max average return is above TRPO's on {len(paper_higher)} of "
-        f"{len(DOMAINS)} domains ({names}). "
+        f"{len(DOMAINS)} domains ({names_or_none(paper_higher)}). "
     )
     for method, compared in agreements.items():
-        same = [env.split("-v")[0] for env, agrees in compared if agrees]
-        other = [env.split("-v")[0] for env, agrees in compared if not agrees]
-        domains = "domain" if len(compared) == 1 else "domains"
         text += (
             f"Ours at {STEPS:,} steps, {LABELS[method]} against TRPO (mean over the seeds): the paper's order on "
-            f"{len(same)} of {len(compared)} {domains} with runs of both ({', '.join(same) or 'none'})"
-            + (f", not on {', '.join(other)}. " if other else ". ")
+            f"{agreement_phrase(compared)}. "
         )
     if not agreements:
         text += "No domain has finished runs of QProp and TRPO yet. "
@@ -665,48 +692,124 @@ VERDICT_SCORE = "curve_mean"
 PROSE = {**LABELS, "qprop-paper-code": "QProp with the paper's code behaviour"}
 #: What the verdict says of a line where it first names it.
 PROSE_NOTES = {"qprop-paper-code": " (biased: the original code's scaling and critic order, conservative eta)"}
-#: The verdict calls a control variate inert where it leaves at least this share of the advantage's variance.
-INERT_RATIO = 0.99
+#: The verdict tells two lines apart where chance alone makes as many domains clear with at most this probability.
+CLEAR_LEVEL = 0.05
+#: The verdict calls a control variate inert where its variance ratio is within this share of 1 on every domain.
+INERT_WITHIN = 0.01
 
 
-def short(env: str) -> str:
-    """:return: a domain's name without its version, ``Hopper`` for ``Hopper-v5``"""
-    return env.split("-v")[0]
+@dataclass(frozen=True)
+class ClearOrder:
+    """One comparison of :data:`VERDICT_COMPARISONS` over the domains on :data:`VERDICT_SCORE`: where it is clear."""
+
+    #: (domain, seeds of the method, seeds of the baseline) where every seed of the method is above every one of the
+    #: baseline (share of pairs 1.00), and where every one is below (0.00)
+    ahead: list[tuple[str, int, int]]
+    behind: list[tuple[str, int, int]]
+    #: (domain, share of pairs) elsewhere
+    unclear: list[tuple[str, float]]
+    #: the domains both run on without finished, comparable runs of both yet
+    pending: list[str]
+    #: per compared domain, the probability that chance alone makes it clear where the two do not differ: 2 / C(n + m,
+    #: n), that n seeds of one are all above, or all below, m of the other, all orders of the n + m runs alike
+    chances: list[float]
+
+    @property
+    def compared(self) -> int:
+        """:return: the number of domains compared"""
+        return len(self.ahead) + len(self.behind) + len(self.unclear)
+
+    @property
+    def clear(self) -> int:
+        """:return: the number of domains where the order is clear"""
+        return len(self.ahead) + len(self.behind)
+
+    @property
+    def expected(self) -> float:
+        """:return: the number of compared domains that chance alone makes clear, on average"""
+        return float(sum(self.chances))
+
+    @property
+    def chance(self) -> float:
+        """:return: the probability that chance alone makes at least :attr:`clear` of the domains clear"""
+        return at_least_tail(self.chances, self.clear)
+
+    @property
+    def apart(self) -> bool:
+        """:return: whether more domains are clear than chance alone makes, at :data:`CLEAR_LEVEL`"""
+        return self.clear > 0 and self.chance <= CLEAR_LEVEL
 
 
-def names_or_none(envs: list[str]) -> str:
-    """:return: the domains' short names joined, "none" for none"""
-    return ", ".join(short(env) for env in envs) or "none"
+def at_least_tail(probabilities: list[float], k: int) -> float:
+    """:return: the probability that at least ``k`` of independent events of ``probabilities`` happen (the tail of
+    the Poisson binomial distribution, by its recursion over the events)"""
+    counts = np.zeros(len(probabilities) + 1)
+    counts[0] = 1.0
+    for p in probabilities:
+        counts[1:] = counts[1:] * (1 - p) + counts[:-1] * p
+        counts[0] *= 1 - p
+    return float(counts[k:].sum())
 
 
-def clear_orders(
+def clear_order(
     comparisons: dict[tuple[str, str, str], Comparison], method: str, baseline: str, column: str = VERDICT_SCORE
-) -> tuple[list[str], list[str], list[tuple[str, float]], float]:
-    """
-    :return: of the domains with finished runs of ``method`` and ``baseline``, those where every seed of the method is
-        above every seed of the baseline on ``column`` (share of pairs 1.00), those where every one is below (0.00),
-        the others with their share, and the number of domains expected at 1.00 or 0.00 by chance alone where the two
-        do not differ: the sum over the domains of 2 / C(n + m, n) for n and m seeds
-    """
-    ahead, behind, unclear, expected = [], [], [], 0.0
-    for (env, first, second), comparison in comparisons.items():
-        share = comparison.shares[column]
-        if (first, second) != (method, baseline) or share is None:
+) -> ClearOrder:
+    """:return: ``method`` against ``baseline`` on ``column`` over the domains that both run on"""
+    ahead: list[tuple[str, int, int]] = []
+    behind: list[tuple[str, int, int]] = []
+    unclear: list[tuple[str, float]] = []
+    pending: list[str] = []
+    chances: list[float] = []
+    for env in LAUNCH_ENVS:
+        if not (runs_on(method, env) and runs_on(baseline, env)):
             continue
-        expected += 2 / comb(comparison.seeds + comparison.baseline_seeds, comparison.seeds)
+        comparison = comparisons.get((env, method, baseline))
+        share = None if comparison is None else comparison.shares[column]
+        if comparison is None or share is None:
+            pending.append(env)
+            continue
+        n, m = comparison.counts[column]
+        chances.append(2 / comb(n + m, n))
         if share == 1.0:
-            ahead.append(env)
+            ahead.append((env, n, m))
         elif share == 0.0:
-            behind.append(env)
+            behind.append((env, n, m))
         else:
             unclear.append((env, share))
-    return ahead, behind, unclear, expected
+    return ClearOrder(ahead, behind, unclear, pending, chances)
+
+
+def seeded(domains: list[tuple[str, int, int]]) -> str:
+    """:return: the domains with their seed counts, ``Ant (2 x 3 seeds)``, "none" for none"""
+    return ", ".join(f"{short(env)} ({n} x {m} seeds)" for env, n, m in domains) or "none"
+
+
+def probability_text(p: float) -> str:
+    """:return: a probability with two decimals, or one significant digit below 0.01 (``0.003``)"""
+    return f"{p:.2f}" if p >= 0.01 else f"{p:.1g}"
+
+
+def chance_text(order: ClearOrder, brief: bool = False) -> str:
+    """
+    :param brief: without the mean number that chance makes clear (for the verdict's first sentences)
+    :return: how many of the compared domains are clear, and how likely chance alone makes as many clear
+    """
+    if order.compared == 1:
+        return (
+            f"{order.clear} of 1 domain clear; chance alone, were the two alike, makes it clear with probability "
+            f"{probability_text(order.chances[0])}"
+        )
+    average = "" if brief else f" ({order.expected:.1f} on average)"
+    return (
+        f"{order.clear} of {order.compared} domains clear; chance alone, were the two alike, makes as many clear with "
+        f"probability {probability_text(order.chance)}{average}"
+    )
 
 
 def pooled_text(summary: dict[str, Any], method: str, baseline: str) -> str | None:
     """
-    :return: the aggregate's probability of improvement of ``method`` over ``baseline`` (curve mean, final return)
-        and where its interval lies against 0.5, None where the aggregate has no such statistic
+    :return: the aggregate's probability of improvement of ``method`` over ``baseline`` (curve mean, final return),
+        where each interval lies against 0.5, and the runs it pools; None where the aggregate has no such statistic
     """
     improvements = {(r["score"], r["method"], r["baseline"]): r for r in summary.get("probability_of_improvement", [])}
     texts = []
@@ -714,145 +817,191 @@ def pooled_text(summary: dict[str, Any], method: str, baseline: str) -> str | No
         record = improvements.get((score, method, baseline))
         if record is None:
             return None
-        side = "above" if record["ci_low"] > 0.5 else "below" if record["ci_high"] < 0.5 else "includes"
-        where = "its interval includes 0.5" if side == "includes" else f"its interval {side} 0.5"
-        texts.append(f"{analyze.interval_text(record)} on {name} ({where})")
-    envs, methods = len(summary["envs"]), summary["methods"]
-    runs = sorted({methods[method]["runs_per_env"], methods[baseline]["runs_per_env"]})
-    each = " or ".join(str(n) for n in runs)
+        side = "above" if record["ci_low"] > 0.5 else "below" if record["ci_high"] < 0.5 else "including"
+        texts.append(f"{analyze.interval_text(record)} on {name} (the interval {side} 0.5)")
+    envs, methods = summary["envs"], summary["methods"]
+    seeds = {tuple(methods[line]["seeds"][env]) for line in (method, baseline) for env in envs}
+    runs = sorted({methods[line]["runs_per_env"] for line in (method, baseline)})
+    pooled = (
+        f"seeds {', '.join(str(seed) for seed in seeds.pop())} of each"
+        if len(seeds) == 1
+        else f"{' or '.join(str(n) for n in runs)} runs of each per domain"
+    )
+    boot = summary["bootstrap"]
+    run_word = "run" if runs[0] == 1 else "runs"
+    coarse = f", coarse with {runs[0]} {run_word} per domain" if runs[0] < analyze.FEW_RUNS else ""
+    domains = "domain" if len(envs) == 1 else "domains"
     return (
-        f"pooled over the {envs} {'domain' if envs == 1 else 'domains'} ({each} runs of each per domain), "
-        f"P({LABELS[method]} > {LABELS[baseline]}) " + ", ".join(texts)
+        f"Pooled over the {len(envs)} {domains} ({pooled}, the runs every domain has; {boot['confidence']:.0%} "
+        f"stratified bootstrap intervals{coarse}): P({PROSE[method]} > {PROSE[baseline]}) " + ", ".join(texts) + "."
     )
 
 
-def control_variate_summary(results: list[dict[str, Any]], method: str = "qprop") -> str | None:
-    """
-    :return: the range over the domains of what ``method``'s control variate did (each domain's mean over its runs of
-        the run's mean variance ratio and corr(A_hat, A_bar)), and what an inert one means; None without its runs
-    """
-    ratios, correlations = {}, {}
+@dataclass(frozen=True)
+class ControlVariate:
+    """What a QProp line's control variate did, per domain with runs: the means over the runs of each run's mean."""
+
+    #: Var(A_hat - eta A_bar) / Var(A_hat), corr(A_hat, A_bar) and the mean eta, by domain
+    ratio: dict[str, float]
+    corr: dict[str, float]
+    eta: dict[str, float]
+
+    @property
+    def inert(self) -> bool:
+        """:return: whether the variance ratio is within :data:`INERT_WITHIN` of 1 on every domain"""
+        return all(abs(value - 1) <= INERT_WITHIN for value in self.ratio.values())
+
+
+def control_variate_of(results: list[dict[str, Any]], method: str = "qprop") -> ControlVariate | None:
+    """:return: what ``method``'s control variate did (its logged diagnostics, finite values only), None without runs"""
+    means: dict[str, dict[str, float]] = {"ratio": {}, "corr": {}, "eta": {}}
+    keys = {"ratio": "train/cv_variance_ratio", "corr": "train/corr_adv_taylor", "eta": "train/eta_optimal_mean"}
     for env in LAUNCH_ENVS:
         runs = [r for r in results if r["env"] == env and method_of(r) == method]
-        ratio = [v for v in (analyze.run_diagnostic(r, "train/cv_variance_ratio") for r in runs) if v is not None]
-        corr = [v for v in (analyze.run_diagnostic(r, "train/corr_adv_taylor") for r in runs) if v is not None]
-        if ratio and corr:
-            ratios[env], correlations[env] = float(np.mean(ratio)), float(np.mean(corr))
-    if not ratios:
+        for name, key in keys.items():
+            values = [v for v in (analyze.run_diagnostic(r, key) for r in runs) if v is not None and np.isfinite(v)]
+            if values:
+                means[name][env] = float(np.mean(values))
+    if not means["ratio"] or not means["corr"]:
         return None
-    lowest = min(ratios, key=ratios.__getitem__)
+    return ControlVariate(means["ratio"], means["corr"], means["eta"])
+
+
+def value_range(values: dict[str, float], digits: int) -> str:
+    """:return: the lowest and highest of ``values``, ``0.999 to 1.006``"""
+    return f"{min(values.values()):.{digits}f} to {max(values.values()):.{digits}f}"
+
+
+def control_variate_summary(cv: ControlVariate, method: str = "qprop") -> str:
+    """:return: the range over the domains of what ``method``'s control variate did, and what that does not say"""
     text = (
-        f"{PROSE[method]}'s control variate (the YAML's eta) left {min(ratios.values()):.3f} to "
-        f"{max(ratios.values()):.3f} of the advantage's variance (per domain, the mean over the runs of "
-        "Var(A_hat - eta A_bar) / Var(A_hat); 1 removes nothing, above 1 adds), with corr(A_hat, A_bar) "
-        f"{min(correlations.values()):.3f} to {max(correlations.values()):.3f}"
+        f"{PROSE[method]}'s control variate (the YAML's eta) left {value_range(cv.ratio, 3)} of the advantage's "
+        "variance (per domain, the mean over the runs of Var(A_hat - eta A_bar) / Var(A_hat), A_hat the GAE advantage "
+        "and A_bar the critic's Taylor term; 1 removes nothing, above 1 adds), with corr(A_hat, A_bar) "
+        f"{value_range(cv.corr, 3)}" + (f" and a mean eta of {value_range(cv.eta, 2)}" if cv.eta else "")
     )
-    if ratios[lowest] >= INERT_RATIO:
+    if cv.inert:
         return text + (
-            f": it removed under {1 - INERT_RATIO:.0%} of it on every domain with runs ({len(ratios)} of "
-            f"{len(LAUNCH_ENVS)}). So where QProp and TRPO differ, the critic's variance reduction is not the reason "
-            "(the estimator is unbiased and its learning signal's variance unchanged, so its gradient is TRPO's in "
-            "mean and, near enough, in noise): the difference lies elsewhere in the two implementations and their "
-            "settings."
+            f": within {INERT_WITHIN:.0%} of 1 on every domain with runs ({len(cv.ratio)} of {len(LAUNCH_ENVS)}). So "
+            "Q-Prop's variance reduction, what its critic is for, did not happen at this budget. The critic's analytic "
+            "term (eta times its action gradient) is still in each update; what it changed at 1M is not measured here "
+            "(at 300k steps the YAML's eta and eta = 0 were within the seeds' spread: docs/benchmarks/optimal_eta.md)."
         )
-    return text + f"; it removed the most on {short(lowest)} ({1 - ratios[lowest]:.1%})."
+    lowest, highest = min(cv.ratio, key=cv.ratio.__getitem__), max(cv.ratio, key=cv.ratio.__getitem__)
+    text += f"; it removed the most on {short(lowest)} ({1 - cv.ratio[lowest]:.1%} of it)"
+    return text + (f" and added the most on {short(highest)} ({cv.ratio[highest] - 1:.1%})." if cv.ratio[highest] > 1 else ".")
+
+
+def untuned_cells(yamls: dict[str, Path] | None = None) -> list[tuple[str, str]]:
+    """:return: (baseline, domain) of the baseline entries (default :data:`BASELINE_YAMLS`) that their YAML's comment
+    does not mark "(tuned", or that have no entry (see :func:`settings_markdown`)"""
+    texts = {algo: path.read_text() for algo, path in (yamls or BASELINE_YAMLS).items()}
+    return [(algo, env) for algo in texts for env in LAUNCH_ENVS if "(tuned" not in (entry_comment(texts[algo], env) or "")]
+
+
+def in_short(orders: dict[tuple[str, str], ClearOrder], cv: ControlVariate | None, headline: LineOrder | None) -> str:
+    """:return: the verdict's first sentences: per comparison whether it is clear beyond chance, the control variate,
+    the headline domain"""
+    parts = []
+    for (method, baseline), order in orders.items():
+        if not order.compared:
+            continue
+        first, second = PROSE[method], PROSE[baseline]
+        sides = [
+            f"{side} on {names_or_none([env for env, _, _ in domains])}"
+            for side, domains in ((f"ahead of {second}", order.ahead), ("behind", order.behind))
+            if domains
+        ]
+        if order.apart:
+            parts.append(f"{first} is {' and '.join(sides)} ({chance_text(order, brief=True)})")
+        else:
+            found = [side.replace(f" of {second}", "", 1) for side in sides]
+            where = "; ".join([*found, chance_text(order, brief=True)])
+            parts.append(f"{first} and {second} are not told apart beyond chance ({where})")
+    if cv is not None and cv.inert:
+        parts.append(f"QProp's control variate removed under {INERT_WITHIN:.0%} of the advantage's variance")
+    if headline is not None:
+        ratio = headline.line_max / headline.trpo_max
+        parts.append(
+            f"on {short(HEADLINE_ENV)}, the paper's headline, QProp's max return is {ratio:.2f} times TRPO's where the "
+            f"paper's was {at_least(paper_headline()[2])} times or more"
+        )
+    return ("In short: " + "; ".join(parts) + ".") if parts else ""
 
 
 def verdict_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]], summary: dict[str, Any]) -> str:
     """
-    :return: the verdict, generated from the runs that have finished: per comparison of :data:`VERDICT_COMPARISONS`,
-        the domains where one method is ahead of the other on every seed pair, behind on every one, and in no clear
-        order; the pooled probability of improvement; the best line per domain; what the control variate did; whether
-        the paper's Table 1 (its order, its headline) holds at 1M. It says how many of the grid's runs it rests on.
+    :return: the verdict, generated from the runs that have finished: how many it rests on and the baseline cells
+        nobody tuned; in short; per comparison of :data:`VERDICT_COMPARISONS` the domains where one line is ahead of
+        the other on every seed pair, behind on every one, in no clear order, and how many chance alone makes clear,
+        with the pooled probability of improvement; what the control variate did; whether the paper's Table 1 (its
+        order, its headline) holds at 1M
     """
     names = set(grid_names())
     done = sum(f"{row['algo']}_{row['env']}_s{row['seed']}" in names for row in rows)
     if done == len(names):
-        lead = f"From all {len(names)} runs of the grid (3 seeds per cell, {STEPS:,} steps each)."
+        lead = f"From all {len(names)} runs of the grid ({len(SEEDS)} seeds per cell, {STEPS:,} steps each)."
     else:
         lead = (
             f"From {done} of the grid's {len(names)} runs ({len(names) - done} pending: these sentences are generated "
             "and change as they land)."
         )
+    untuned = defaultdict(list)
+    for algo, env in untuned_cells():
+        untuned[algo].append(env)
     lead += (
-        " On a domain, a method is ahead of another where every seed of it has a higher mean of the evaluation curve "
-        "than every seed of the other (the share of seed pairs won is 1.00), behind where every one is lower (0.00), "
-        "and in no clear order otherwise (the share in brackets)."
+        " The curve mean is the mean of a run's evaluation curve over its budget, the sample-efficiency number. On a "
+        "domain, a line is ahead of another where every seed of it has a higher curve mean than every seed of the "
+        "other (the share of seed pairs won is 1.00), behind where every one is lower (0.00), and in no clear order "
+        "otherwise (the share in brackets). Baseline cells whose settings nobody tuned (their YAML comments): "
+        + "; ".join(f"{PROSE[algo]} on {names_or_none(envs)}" for algo, envs in untuned.items())
+        + " (a baseline's loss there says less)."
     )
     comparisons = domain_comparisons(rows)
     groups = groups_of(rows)
-    lines, noted = [lead, ""], set()
-    for method, baseline in VERDICT_COMPARISONS:
-        ahead, behind, unclear, expected = clear_orders(comparisons, method, baseline)
-        pending = [env for env in LAUNCH_ENVS if runs_on(method, env) and (env, method, baseline) not in comparisons]
-        if not (ahead or behind or unclear):
-            continue
-        compared = len(ahead) + len(behind) + len(unclear)
+    orders = {pair: clear_order(comparisons, *pair) for pair in VERDICT_COMPARISONS}
+    cv = control_variate_of(results)
+    headline = line_order(groups, HEADLINE_ENV, "qprop")
+    lines = [lead, "", in_short(orders, cv, headline), ""]
+    noted: set[str] = set()
+    for (method, baseline), order in orders.items():
         note = PROSE_NOTES.get(method, "") if method not in noted else ""
         noted.add(method)
-        text = (
-            f"- **{PROSE[method]}{note} against {PROSE[baseline]}**: ahead on "
-            f"{names_or_none(ahead)}; behind on {names_or_none(behind)}"
-            + ("; no clear order on " + ", ".join(f"{short(env)} ({share:.2f})" for env, share in unclear) if unclear else "")
-            + (f"; pending on {names_or_none(pending)}" if pending else "")
-            + (
-                f" (by chance alone, where the two do not differ, {expected:.1f} of these {compared} domains would "
-                "show as ahead or behind)"
-                if compared > 1
-                else f" (by chance alone, where the two do not differ, it would show as ahead or behind with "
-                f"probability {expected:.2f})"
-            )
-        )
+        parts = [f"ahead on {seeded(order.ahead)}", f"behind on {seeded(order.behind)}"] if order.compared else []
+        if order.unclear:
+            parts.append("no clear order on " + ", ".join(f"{short(env)} ({share:.2f})" for env, share in order.unclear))
+        if order.pending:
+            parts.append(f"pending on {names_or_none(order.pending)}")
+        text = f"- **{PROSE[method]}{note} against {PROSE[baseline]}**: " + "; ".join(parts) + "."
+        if order.compared:
+            chance = chance_text(order)
+            text += f" {chance[0].upper()}{chance[1:]}."
         pooled = pooled_text(summary, method, baseline)
-        lines.append(text + (f"; {pooled}." if pooled else "."))
-    best = defaultdict(list)
-    for env in LAUNCH_ENVS:
-        means = {
-            method: float(np.mean([row[VERDICT_SCORE] for row in groups[env, method]]))
-            for method in AGGREGATE_METHODS
-            if groups.get((env, method)) and all(row[VERDICT_SCORE] is not None for row in groups[env, method])
-        }
-        if len(means) == len(AGGREGATE_METHODS):
-            best[max(means, key=means.__getitem__)].append(env)
-    if best:
-        lines.append(
-            "- **Highest mean of the evaluation curve** (mean over the seeds), per domain: "
-            + "; ".join(f"{PROSE[method]} on {names_or_none(best.get(method, []))}" for method in AGGREGATE_METHODS)
-            + "."
-        )
-    control = control_variate_summary(results)
-    if control:
-        lines.append(f"- **The control variate**: {control}")
+        lines.append(text + (f" {pooled}" if pooled else ""))
+    if cv is not None:
+        lines.append(f"- **The control variate**: {control_variate_summary(cv)}")
     agreements = paper_order_agreements(groups)
-    if agreements:
-        orders = []
-        for method, compared in agreements.items():
-            same = [env for env, agrees in compared if agrees]
-            other = [env for env, agrees in compared if not agrees]
-            domains = "domain" if len(compared) == 1 else "domains"
-            orders.append(
-                f"for {PROSE[method]} on {len(same)} of {len(compared)} {domains} ({names_or_none(same)}"
-                + (f"; not {names_or_none(other)})" if other else ")")
+    q_max, t_max, ratio = paper_headline()
+    headlines = []
+    for method in PAPER_ORDER_LINES:
+        order = line_order(groups, HEADLINE_ENV, method)
+        if order is not None:
+            headlines.append(
+                f"{PROSE[method]}'s max return is {order.line_max / order.trpo_max:.2f} times TRPO's "
+                f"({order.line_max:.0f} against {order.trpo_max:.0f})"
             )
-        _, paper = PAPER_TABLE1[short(HEADLINE_ENV)]
-        q_max, t_max = paper["TR-c-Q-Prop"][0], paper["TRPO"][0]
-        headline = []
-        for method in PAPER_ORDER_LINES:
-            order = line_order(groups, HEADLINE_ENV, method)
-            if order is not None:
-                headline.append(
-                    f"{PROSE[method]}'s max return is {order.line_max / order.trpo_max:.2f} times TRPO's "
-                    f"({order.line_max:.0f} against {order.trpo_max:.0f})"
-                )
-            elif runs_on(method, HEADLINE_ENV):
-                headline.append(f"{PROSE[method]}: pending")
-        lines.append(
-            "- **The paper's Table 1 at 1M steps**: its order of TR-c-Q-Prop and TRPO by max average return holds "
-            + ", ".join(orders)
-            + f". Its headline, {short(HEADLINE_ENV)}, where TR-c-Q-Prop's max return is above "
-            f"{paper_figure(q_max) / paper_figure(t_max):.1f} times TRPO's in up to 30k episodes (of order 1e7 "
-            f"steps): at {STEPS:,} steps " + "; ".join(headline) + "."
-        )
+        elif runs_on(method, HEADLINE_ENV):
+            headlines.append(f"{PROSE[method]}: pending")
+    orders_text = "; ".join(f"for {PROSE[method]} on {agreement_phrase(compared)}" for method, compared in agreements.items())
+    lines.append(
+        "- **The paper's Table 1 at 1M steps**: by the mean max average return, the paper's order of TR-c-Q-Prop (its "
+        "conservative Q-Prop with TRPO updates) and TRPO holds "
+        + (orders_text or "on no domain yet (none has finished runs of both)")
+        + ". An order of two means over 3 seeds or fewer can be noise (the report's paper-order table has the seed "
+        "pairs), and the paper's figures are each the best of a sweep on the v1 tasks in up to 30k episodes. Its "
+        f"headline, {short(HEADLINE_ENV)}: TR-c-Q-Prop's max return {at_least(ratio)} times TRPO's or more ({q_max} "
+        f"against {t_max}, of order 1e7 steps); at {STEPS:,} steps " + "; ".join(headlines) + "."
+    )
     return "\n".join(lines)
 
 
@@ -1137,7 +1286,7 @@ def alternatives_markdown(rows: list[dict[str, Any]], results: list[dict[str, An
         "|---|" + "---:|" * (len(ours) + 3),
     ]
     for env in DOMAINS:
-        name = env.split("-v")[0]
+        name = short(env)
         cells = [final_max_cell(groups.get((env, method), [])) for method in ours]
         for algo in ("td3", "sac"):
             found = ZOO_BENCHMARK.get((algo, f"{name}-v3"))
@@ -1180,7 +1329,7 @@ def zoo_baselines_markdown(rows: list[dict[str, Any]], results: list[dict[str, A
     ]
     notes = []
     for env in DOMAINS:
-        name = env.split("-v")[0]
+        name = short(env)
         cells = []
         for method in baselines:
             cells.append(final_max_cell(groups.get((env, method), [])))

@@ -157,20 +157,30 @@ def test_report(report: Path) -> None:
     assert "| Hopper-v5 | 0.50 / 1.00 (2 x 2) | 1.00 / 1.00 (2 x 1) | - | - |" in readme
     assert "| Reacher-v5 | pending | pending | - | - |" in readme
     # The verdict, in the report and in the README: on the curve mean (QProp 1755, 1875; TRPO 1000, 1999; PPO 450)
-    # QProp is in no clear order with TRPO (0.50) and ahead of PPO on Hopper, the one domain with runs of both.
+    # QProp is in no clear order with TRPO (0.50) and ahead of PPO on Hopper, the one domain with runs of both; with
+    # 2 seeds against 1 chance alone makes that clear with probability 2 / C(3, 2) = 0.67, so it is not beyond chance.
     assert "an old verdict" not in readme and "## Where QProp wins and where it loses" in text
     verdict = text.split("## Where QProp wins and where it loses")[1].split("## Plan and progress")[0].strip()
-    assert verdict in readme
+    assert f"<!-- table1: verdict -->\n{verdict}\n<!-- /table1 -->" in readme
     assert verdict.startswith("From 7 of the grid's 69 runs (62 pending")
+    assert "nobody tuned (their YAML comments): TRPO on Reacher, Humanoid; PPO on Ant" in verdict  # the real YAMLs
+    assert (
+        "In short: QProp and TRPO are not told apart beyond chance (0 of 1 domain clear; chance alone, were the two "
+        "alike, makes it clear with probability 0.33); QProp and PPO are not told apart beyond chance (ahead on Hopper; "
+        "1 of 1 domain clear;" in verdict
+    )
     assert "- **QProp against TRPO**: ahead on none; behind on none; no clear order on Hopper (0.50); pending on " in verdict
-    assert "- **QProp against PPO**: ahead on Hopper; behind on none; pending on Reacher, Swimmer," in verdict
-    assert "show as ahead or behind with probability 0.67); pooled over the 1 domain (1 or 2 runs" in verdict  # 2 / C(3, 2)
-    assert "per domain: QProp on Hopper; TRPO on none; PPO on none." in verdict  # Reacher waits for QProp
-    assert "paper's code behaviour" not in verdict.split("- **The paper's Table 1")[0]  # no run of that line yet
-    assert "holds for QProp on 1 of 1 domain (Hopper)." in verdict
-    assert "QProp: pending; QProp with the paper's code behaviour: pending." in verdict
+    assert "- **QProp against PPO**: ahead on Hopper (2 x 1 seeds); behind on none; pending on Reacher," in verdict
+    assert "makes it clear with probability 0.67. Pooled over the 1 domain (1 or 2 runs of each per domain" in verdict
+    assert "coarse with 1 run per domain): P(QProp > PPO) 1.000 [1.000, 1.000] on the curve mean (the interval" in verdict
+    # The paper's-code line has no run: its comparisons are pending on its two domains, and nothing else is said of it.
+    assert (
+        "behaviour (biased: the original code's scaling and critic order, conservative eta) against TRPO**: pending on "
+        "HalfCheetah, Humanoid." in verdict
+    )
+    assert "holds for QProp on 1 of 1 domain with runs of both (Hopper)." in verdict
+    assert "at 1,000 steps QProp: pending; QProp with the paper's code behaviour: pending." in verdict
     assert "control variate" not in verdict  # the synthetic runs log no diagnostics
-    assert "| HalfCheetah-v5 | pending | pending | pending | pending |" in readme
     # Per domain, the share of seed pairs won: QProp's two Hopper seeds above TRPO's and PPO's on the final and the max
     # return; on the curve mean (QProp 1755, 1875; TRPO 1000, 1999) both above TRPO's seed 0 only. No comparison on
     # Reacher, where QProp has no run.
@@ -217,7 +227,8 @@ def test_committed_pages_are_generated() -> None:
     results, _, table_rows, rows = table1.load_grid([out / "runs"])
     verdict = table1.verdict_markdown(rows, results, json.loads((out / "aggregate.json").read_text()))
     readme = (table1.ROOT / "README.md").read_text()
-    assert table1.fill_page(readme, table_rows, rows, verdict) == readme
+    stale = "the README's Table 1 blocks are not the records': regenerate them with `python -m benchmarks.table1`"
+    assert table1.fill_page(readme, table_rows, rows, verdict) == readme, stale
     assert f"<!-- table1: verdict -->\n{verdict}\n<!-- /table1 -->" in readme
     assert f"## Where QProp wins and where it loses\n\n{verdict}\n\n" in (table1.DOCS / "table1.md").read_text()
     with (out / "summary.csv").open() as file:
@@ -256,44 +267,108 @@ def test_paper_figures_and_order() -> None:
     assert table1.order_cell(1.0, 1.0, ("a", "b")) == "tie"
 
 
-def test_verdict_parts(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The verdict's parts: domains ahead, behind and unclear, the pooled text, the control variate's summary."""
+def test_clear_order() -> None:
+    """Per comparison the domains ahead, behind, unclear and pending, and how likely chance alone makes as many clear."""
+    shares = {"curve_mean": 1.0}
     comparisons = {
-        ("Hopper-v5", "qprop", "trpo"): table1.Comparison(3, 3, {"curve_mean": 1.0}),
-        ("Ant-v5", "qprop", "trpo"): table1.Comparison(3, 2, {"curve_mean": 0.0}),
-        ("Swimmer-v5", "qprop", "trpo"): table1.Comparison(1, 1, {"curve_mean": 0.5}),
-        ("Reacher-v5", "qprop", "trpo"): table1.Comparison(1, 1, {"curve_mean": None}),  # a run that stops early
-        ("Hopper-v5", "qprop", "ppo"): table1.Comparison(3, 3, {"curve_mean": 0.0}),  # another comparison
+        ("Hopper-v5", "qprop", "trpo"): table1.Comparison(3, 3, shares, {"curve_mean": (3, 3)}),
+        # 3 runs, one stopped early: the chance counts the 2 values the share compares, 2 / C(4, 2)
+        ("Ant-v5", "qprop", "trpo"): table1.Comparison(3, 2, {"curve_mean": 0.0}, {"curve_mean": (2, 2)}),
+        ("Swimmer-v5", "qprop", "trpo"): table1.Comparison(1, 1, {"curve_mean": 0.5}, {"curve_mean": (1, 1)}),
+        # no value of one side: pending, as a domain without runs
+        ("Reacher-v5", "qprop", "trpo"): table1.Comparison(1, 1, {"curve_mean": None}, {"curve_mean": (0, 1)}),
+        ("Hopper-v5", "qprop", "ppo"): table1.Comparison(3, 3, {"curve_mean": 0.0}, {"curve_mean": (3, 3)}),  # not it
     }
-    ahead, behind, unclear, expected = table1.clear_orders(comparisons, "qprop", "trpo")
-    assert (ahead, behind, unclear) == (["Hopper-v5"], ["Ant-v5"], [("Swimmer-v5", 0.5)])
-    assert expected == pytest.approx(2 / 20 + 2 / 10 + 2 / 2)
+    order = table1.clear_order(comparisons, "qprop", "trpo")
+    assert (order.ahead, order.behind, order.unclear) == ([("Hopper-v5", 3, 3)], [("Ant-v5", 2, 2)], [("Swimmer-v5", 0.5)])
+    assert order.pending == ["Reacher-v5", "HalfCheetah-v5", "Walker2d-v5", "Humanoid-v5"]
+    assert order.chances == pytest.approx([1.0, 2 / 20, 2 / 6])  # Swimmer 1 x 1: one pair is always clear
+    assert (order.compared, order.clear, order.expected) == (3, 2, pytest.approx(0.1 + 1 + 1 / 3))
+    # at least 2 of 3 clear: Swimmer always is, so one of Hopper (0.1) and Ant (1/3) or both: 1 - 0.9 * (2/3) = 0.4
+    assert order.chance == pytest.approx(0.4) and not order.apart
+    # The paper-code line runs on two domains only: its comparison with TRPO covers them alone.
+    assert table1.clear_order({}, "qprop-paper-code", "trpo").pending == ["HalfCheetah-v5", "Humanoid-v5"]
+
+
+def test_at_least_tail() -> None:
+    """The Poisson binomial tail against the binomial and against enumeration."""
+    assert table1.at_least_tail([0.1] * 7, 0) == pytest.approx(1.0)
+    assert table1.at_least_tail([0.1] * 7, 1) == pytest.approx(1 - 0.9**7)
+    assert table1.at_least_tail([0.1] * 7, 7) == pytest.approx(0.1**7)
+    probabilities = [0.1, 0.2, 1 / 3, 0.5]
+    outcomes = np.array(np.meshgrid(*[[0, 1]] * 4)).reshape(4, -1).T
+    weights = np.prod(np.where(outcomes == 1, probabilities, 1 - np.array(probabilities)), axis=1)
+    for k in range(5):
+        assert table1.at_least_tail(probabilities, k) == pytest.approx(weights[outcomes.sum(axis=1) >= k].sum()), k
+    assert table1.probability_text(0.6912) == "0.69" and table1.probability_text(0.0041) == "0.004"
+
+
+def test_pooled_text() -> None:
+    """The aggregate's probability of improvement, each interval against 0.5, and the runs it pools."""
     record = {"estimate": 0.6, "ci_low": 0.51, "ci_high": 0.7}
     summary = {
         "envs": ["Hopper-v5", "Ant-v5"],
-        "methods": {"qprop": {"runs_per_env": 3}, "trpo": {"runs_per_env": 2}},
+        "methods": {
+            "qprop": {"runs_per_env": 3, "seeds": {"Hopper-v5": [0, 1, 2], "Ant-v5": [0, 1, 2]}},
+            "trpo": {"runs_per_env": 2, "seeds": {"Hopper-v5": [0, 1], "Ant-v5": [0, 2]}},
+        },
+        "bootstrap": {"confidence": 0.95},
         "probability_of_improvement": [
             {"score": "curve_mean", "method": "qprop", "baseline": "trpo", **record},
-            {"score": "final_return", "method": "qprop", "baseline": "trpo", **record, "ci_low": 0.4},
+            {"score": "final_return", "method": "qprop", "baseline": "trpo", **record, "ci_low": 0.4, "ci_high": 0.45},
         ],
     }
     assert table1.pooled_text(summary, "qprop", "trpo") == (
-        "pooled over the 2 domains (2 or 3 runs of each per domain), P(QProp > TRPO) 0.600 [0.510, 0.700] on the curve "
-        "mean (its interval above 0.5), 0.600 [0.400, 0.700] on the final return (its interval includes 0.5)"
+        "Pooled over the 2 domains (2 or 3 runs of each per domain, the runs every domain has; 95% stratified bootstrap "
+        "intervals, coarse with 2 runs per domain): P(QProp > TRPO) 0.600 [0.510, 0.700] on the curve mean (the "
+        "interval above 0.5), 0.600 [0.400, 0.450] on the final return (the interval below 0.5)."
     )
     assert table1.pooled_text(summary, "qprop", "ppo") is None
+
+
+def test_control_variate_summary() -> None:
+    """What the control variate did: the range over the domains, inert only within 1% of 1 on every domain."""
     runs = []
-    for env, ratio in (("Hopper-v5", [1.0, 0.998]), ("Ant-v5", [1.002, 1.004])):
+    cells = [
+        ("Hopper-v5", [1.0, 0.998], [0.01, 0.03]),
+        ("Ant-v5", [1.002, 1.004], [0.05, 0.05]),
+        ("Swimmer-v5", [float("nan"), 1.0], [float("nan"), 0.9]),  # a NaN in a run's log: the run has no value
+    ]
+    for env, ratio, corr in cells:
         run = make_record("qprop", "Hopper-v5", 0)
-        run.update(env=env, train_log={"train/cv_variance_ratio": ratio, "train/corr_adv_taylor": [0.01, 0.03]})
+        run.update(env=env, train_log={"train/cv_variance_ratio": ratio, "train/corr_adv_taylor": corr})
         runs.append(run)
-    inert = table1.control_variate_summary(runs)
-    assert inert is not None and "left 0.999 to 1.003 of the advantage's variance" in inert
-    assert "corr(A_hat, A_bar) 0.020 to 0.020" in inert and "under 1% of it on every domain with runs (2 of 7)" in inert
+    cv = table1.control_variate_of([*runs, make_record("trpo", "Hopper-v5", 0)])
+    assert cv is not None and cv.inert and cv.eta == {}
+    assert cv.ratio == pytest.approx({"Hopper-v5": 0.999, "Ant-v5": 1.003})
+    text = table1.control_variate_summary(cv)
+    assert "left 0.999 to 1.003 of the advantage's variance" in text and "corr(A_hat, A_bar) 0.020 to 0.050:" in text
+    assert "within 1% of 1 on every domain with runs (2 of 7)" in text and "did not happen at this budget" in text
+    runs[1]["train_log"]["train/cv_variance_ratio"] = [1.02, 1.04]  # adds 3%: not inert
+    added = table1.control_variate_summary(table1.control_variate_of(runs))
+    assert added.endswith("; it removed the most on Hopper (0.1% of it) and added the most on Ant (3.0%).")
     runs[1]["train_log"]["train/cv_variance_ratio"] = [0.5, 0.7]
-    active = table1.control_variate_summary(runs)
-    assert active is not None and active.endswith("; it removed the most on Ant (40.0%).") and "not the reason" not in active
-    assert table1.control_variate_summary([make_record("trpo", "Hopper-v5", 0)]) is None
+    removed = table1.control_variate_of(runs)
+    assert removed is not None and not removed.inert
+    assert table1.control_variate_summary(removed).endswith("; it removed the most on Ant (40.0% of it).")
+    assert table1.control_variate_of([make_record("trpo", "Hopper-v5", 0)]) is None
+
+
+def test_verdict_of_a_complete_grid() -> None:
+    """With every run of the grid finished, the verdict says so; two lines apart beyond chance are named so."""
+    rows = []
+    for name in table1.grid_names():
+        method, env, seed = name.split("_")
+        value = {"qprop": 3.0, "trpo": 1.0, "ppo": 2.0}.get(method, 0.0) + int(seed[1:]) / 10  # QProp above all
+        rows.append({"env": env, "algo": method, "seed": int(seed[1:]), "curve_mean": value, "final_return": value,
+                     "max_return": value})  # fmt: skip
+    verdict = table1.verdict_markdown(rows, [], {})
+    assert verdict.startswith("From all 69 runs of the grid (3 seeds per cell, 1,000,000 steps each).")
+    assert (
+        "In short: QProp is ahead of TRPO on Reacher, Swimmer, Hopper, HalfCheetah, Walker2d, Ant, Humanoid (7 of 7 "
+        "domains clear; chance alone, were the two alike, makes as many clear with probability 1e-07);" in verdict
+    )
+    assert "- **QProp against PPO**: ahead on Reacher (3 x 3 seeds)," in verdict and "Pooled" not in verdict
 
 
 def test_fill_blocks() -> None:
