@@ -822,17 +822,18 @@ def pooled_text(summary: dict[str, Any], method: str, baseline: str) -> str | No
     envs, methods = summary["envs"], summary["methods"]
     seeds = {tuple(methods[line]["seeds"][env]) for line in (method, baseline) for env in envs}
     runs = sorted({methods[line]["runs_per_env"] for line in (method, baseline)})
+    n, m = methods[method]["runs_per_env"], methods[baseline]["runs_per_env"]
     pooled = (
         f"seeds {', '.join(str(seed) for seed in seeds.pop())} of each"
         if len(seeds) == 1
-        else f"{' or '.join(str(n) for n in runs)} runs of each per domain"
+        else f"{n} {'run' if n == 1 else 'runs'} of {PROSE[method]} and {m} of {PROSE[baseline]} per domain"
     )
     boot = summary["bootstrap"]
     run_word = "run" if runs[0] == 1 else "runs"
     coarse = f", coarse with {runs[0]} {run_word} per domain" if runs[0] < analyze.FEW_RUNS else ""
     domains = "domain" if len(envs) == 1 else "domains"
     return (
-        f"Pooled over the {len(envs)} {domains} ({pooled}, the runs every domain has; {boot['confidence']:.0%} "
+        f"Pooled over the {len(envs)} {domains} ({pooled}, as many as each has on every domain; {boot['confidence']:.0%} "
         f"stratified bootstrap intervals{coarse}): P({PROSE[method]} > {PROSE[baseline]}) " + ", ".join(texts) + "."
     )
 

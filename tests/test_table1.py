@@ -171,7 +171,7 @@ def test_report(report: Path) -> None:
     )
     assert "- **QProp against TRPO**: ahead on none; behind on none; no clear order on Hopper (0.50); pending on " in verdict
     assert "- **QProp against PPO**: ahead on Hopper (2 x 1 seeds); behind on none; pending on Reacher," in verdict
-    assert "makes it clear with probability 0.67. Pooled over the 1 domain (1 or 2 runs of each per domain" in verdict
+    assert "makes it clear with probability 0.67. Pooled over the 1 domain (2 runs of QProp and 1 of PPO per domain" in verdict
     assert "coarse with 1 run per domain): P(QProp > PPO) 1.000 [1.000, 1.000] on the curve mean (the interval" in verdict
     # The paper's-code line has no run: its comparisons are pending on its two domains, and nothing else is said of it.
     assert (
@@ -319,9 +319,9 @@ def test_pooled_text() -> None:
         ],
     }
     assert table1.pooled_text(summary, "qprop", "trpo") == (
-        "Pooled over the 2 domains (2 or 3 runs of each per domain, the runs every domain has; 95% stratified bootstrap "
-        "intervals, coarse with 2 runs per domain): P(QProp > TRPO) 0.600 [0.510, 0.700] on the curve mean (the "
-        "interval above 0.5), 0.600 [0.400, 0.450] on the final return (the interval below 0.5)."
+        "Pooled over the 2 domains (3 runs of QProp and 2 of TRPO per domain, as many as each has on every domain; 95% "
+        "stratified bootstrap intervals, coarse with 2 runs per domain): P(QProp > TRPO) 0.600 [0.510, 0.700] on the "
+        "curve mean (the interval above 0.5), 0.600 [0.400, 0.450] on the final return (the interval below 0.5)."
     )
     assert table1.pooled_text(summary, "qprop", "ppo") is None
 
