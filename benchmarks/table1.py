@@ -962,8 +962,8 @@ def verdict_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]], 
     groups = groups_of(rows)
     orders = {pair: clear_order(comparisons, *pair) for pair in VERDICT_COMPARISONS}
     cv = control_variate_of(results)
-    headline = line_order(groups, HEADLINE_ENV, "qprop")
-    lines = [lead, "", in_short(orders, cv, headline), ""]
+    headline_orders = {method: line_order(groups, HEADLINE_ENV, method) for method in PAPER_ORDER_LINES}
+    lines = [lead, "", in_short(orders, cv, headline_orders["qprop"]), ""]
     noted: set[str] = set()
     for (method, baseline), order in orders.items():
         note = PROSE_NOTES.get(method, "") if method not in noted else ""
@@ -985,7 +985,7 @@ def verdict_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]], 
     q_max, t_max, ratio = paper_headline()
     headlines = []
     for method in PAPER_ORDER_LINES:
-        order = line_order(groups, HEADLINE_ENV, method)
+        order = headline_orders[method]
         if order is not None:
             headlines.append(
                 f"{PROSE[method]}'s max return is {order.line_max / order.trpo_max:.2f} times TRPO's "
