@@ -892,6 +892,7 @@ def analyze(
     diagnostics: Sequence[str] = (),
     baselines: Sequence[str] = BASELINES,
     pages: Sequence[Path] = (),
+    envs: Sequence[str] | None = None,
 ) -> list[Path]:
     """
     Write figures, ``table.md``, ``results.md``, ``summary.csv``, ``aggregate.json`` and ``aggregate.csv`` for the
@@ -903,11 +904,14 @@ def analyze(
     :param diagnostics: ``train_log`` keys for a table of training diagnostics (:func:`diagnostics_markdown`)
     :param baselines: the methods the probability of improvement is over (:func:`aggregate`)
     :param pages: markdown pages whose marked tables to fill in place (:func:`fill_page`)
+    :param envs: analyse only the runs on these envs (default: every env with runs)
     :return: the written files
     """
     results = load_results(results_dirs)
+    if envs is not None:
+        results = [result for result in results if result["env"] in envs]
     if not results:
-        raise SystemExit(f"no result.json in {results_dirs}")
+        raise SystemExit(f"no result.json in {results_dirs}" + (f" on {', '.join(envs)}" if envs is not None else ""))
     rows = summarize(results, overrides)
     filled = {page: fill_page(page.read_text(), rows) for page in pages}  # before any file is written
     out.mkdir(parents=True, exist_ok=True)
@@ -990,6 +994,7 @@ def main(argv: list[str] | None = None) -> int:
         help="run.py's results folders or --record folders, merged (a run in several must have the same results)",
     )
     parser.add_argument("--out", type=Path, default=DOCS, help="output folder")
+    parser.add_argument("--envs", nargs="+", default=None, help="analyse only the runs on these env ids (default: all)")
     parser.add_argument("--band", choices=["std", "minmax"], default="std", help="shaded band: ±1 std or min-max across seeds")
     parser.add_argument(
         "--threshold",
@@ -1063,6 +1068,7 @@ def main(argv: list[str] | None = None) -> int:
             args.diagnostics,
             args.baselines,
             args.page,
+            args.envs,
         )
     except ValueError as error:  # a run with different results in two folders, or a page's malformed table
         raise SystemExit(str(error)) from error

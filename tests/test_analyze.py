@@ -311,6 +311,18 @@ def test_diagnostics_in_report(results: Path, out: Path, tmp_path: Path) -> None
         assert "## Training diagnostics" not in (out / name).read_text()
 
 
+def test_envs_filter(results: Path, tmp_path: Path) -> None:
+    """--envs analyses only the runs on those envs; an env without runs is refused, naming it."""
+    assert analyze.main(["--results", str(results), "--out", str(tmp_path), "--bootstrap-reps", "50",
+                         "--envs", "Pendulum-v1"]) == 0  # fmt: skip
+    with open(tmp_path / "summary.csv") as file:
+        assert {row["env"] for row in csv.DictReader(file)} == {"Pendulum-v1"}
+    assert not (tmp_path / "curves_Hopper-v5.png").exists() and (tmp_path / "curves_Pendulum-v1.png").exists()
+    with pytest.raises(SystemExit, match="on Ant-v5"):
+        analyze.main(["--results", str(results), "--out", str(tmp_path / "none"), "--envs", "Ant-v5"])
+    assert not (tmp_path / "none").exists()
+
+
 PAGE = """# A page
 
 Prose that stays.
