@@ -25,8 +25,8 @@ refused; default ``docs/benchmarks/table1/runs``) and writes:
   timesteps, max_return, final_return, curve_mean, steps_to_threshold, wall_s``), ``aggregate.json``,
   ``curves.png`` (the seven domains) and ``performance_profiles.png``;
 - in place, the tables that the README marks (``--page``, see :func:`benchmarks.analyze.fill_page` and
-  :func:`fill_blocks`): its Results section's Table 1 figures, the shares of seed pairs won and the verdict, ``pending`` in
-  the cells whose runs have not finished.
+  :func:`fill_blocks`): its Results section's Table 1 figures, the shares of seed pairs won and the verdict's lead and
+  "In short", ``pending`` in the cells whose runs have not finished.
 
 The numbers are those of ``benchmarks.analyze`` (:func:`analyze.seed_stats`: max return, final return = the mean of
 the last 3 evaluations, mean of the evaluation curve, steps to threshold; :func:`analyze.aggregate`: IQM and probability of
@@ -901,8 +901,8 @@ def untuned_cells(yamls: dict[str, Path] | None = None) -> list[tuple[str, str]]
 
 
 def in_short(orders: dict[tuple[str, str], ClearOrder], cv: ControlVariate | None, headline: LineOrder | None) -> str:
-    """:return: the verdict's first sentences: per comparison whether it is clear beyond chance, the control variate,
-    the headline domain"""
+    """:return: the verdict's first lines, a list: per comparison whether it is clear beyond chance, the control
+    variate, the headline domain"""
     parts = []
     for (method, baseline), order in orders.items():
         if not order.compared:
@@ -917,21 +917,26 @@ def in_short(orders: dict[tuple[str, str], ClearOrder], cv: ControlVariate | Non
             parts.append(f"{first} is {' and '.join(sides)} ({chance_text(order, brief=True)})")
         else:
             found = [side.replace(f" of {second}", "", 1) for side in sides]
+            if found:  # the first names whose side it is: "QProp ahead on Ant; behind on Humanoid"
+                found[0] = f"{first} {found[0]}"
             where = "; ".join([*found, chance_text(order, brief=True)])
             parts.append(f"{first} and {second} are not told apart beyond chance ({where})")
     if cv is not None and cv.inert:
-        parts.append(f"QProp's control variate removed under {INERT_WITHIN:.0%} of the advantage's variance")
+        parts.append(f"QProp's control variate removed under {INERT_WITHIN:.0%} of the advantage's variance on every domain")
     if headline is not None:
         ratio = headline.line_max / headline.trpo_max
         parts.append(
             f"on {short(HEADLINE_ENV)}, the paper's headline, QProp's max return is {ratio:.2f} times TRPO's where the "
             f"paper's was {at_least(paper_headline()[2])} times or more"
         )
-    return ("In short: " + "; ".join(parts) + ".") if parts else ""
+    return ("In short:\n\n" + "\n".join(f"- {part[0].upper()}{part[1:]}." for part in parts)) if parts else ""
 
 
-def verdict_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]], summary: dict[str, Any]) -> str:
+def verdict_markdown(
+    rows: list[dict[str, Any]], results: list[dict[str, Any]], summary: dict[str, Any], brief: bool = False
+) -> str:
     """
+    :param brief: only the lead and "In short" (:func:`in_short`), the README's verdict
     :return: the verdict, generated from the runs that have finished: how many it rests on and the baseline cells
         nobody tuned; in short; per comparison of :data:`VERDICT_COMPARISONS` the domains where one line is ahead of
         the other on every seed pair, behind on every one, in no clear order, and how many chance alone makes clear,
@@ -963,7 +968,10 @@ def verdict_markdown(rows: list[dict[str, Any]], results: list[dict[str, Any]], 
     orders = {pair: clear_order(comparisons, *pair) for pair in VERDICT_COMPARISONS}
     cv = control_variate_of(results)
     headline_orders = {method: line_order(groups, HEADLINE_ENV, method) for method in PAPER_ORDER_LINES}
-    lines = [lead, "", in_short(orders, cv, headline_orders["qprop"]), ""]
+    lines = [lead, "", in_short(orders, cv, headline_orders["qprop"])]
+    if brief:
+        return "\n".join(lines)
+    lines.append("")
     noted: set[str] = set()
     for (method, baseline), order in orders.items():
         note = PROSE_NOTES.get(method, "") if method not in noted else ""
@@ -1039,7 +1047,7 @@ def comparisons_compact_markdown(rows: list[dict[str, Any]]) -> str:
 def fill_blocks(text: str, blocks: dict[str, str]) -> str:
     """
     :param blocks: by name, the text of the blocks of that name (the report's: ``comparisons``,
-        :func:`comparisons_compact_markdown`; ``verdict``, :func:`verdict_markdown`)
+        :func:`comparisons_compact_markdown`; ``verdict``, :func:`verdict_markdown`; ``brief``, its lead and "In short")
     :return: ``text`` with each block that :data:`PAGE_BLOCK` marks filled with its text
     :raises ValueError: a block whose name ``blocks`` does not have (before the page changes)
     """
@@ -1698,12 +1706,14 @@ def load_grid(
     return results, left_out, table_rows, run_rows(results)
 
 
-def fill_page(text: str, table_rows: list[dict[str, Any]], rows: list[dict[str, Any]], verdict: str) -> str:
+def fill_page(text: str, table_rows: list[dict[str, Any]], rows: list[dict[str, Any]], verdict: str, brief: str) -> str:
     """
+    :param verdict: the verdict (:func:`verdict_markdown`), for the blocks named ``verdict``
+    :param brief: its lead and "In short" (``brief=True``), for the blocks named ``brief``
     :return: a page's text with its marked blocks filled: analyze.py's tables (:func:`benchmarks.analyze.fill_page`,
         "pending" in the cells not yet run), the shares of seed pairs won and the verdict (:func:`fill_blocks`)
     """
-    blocks = {"comparisons": comparisons_compact_markdown(rows), "verdict": verdict}
+    blocks = {"comparisons": comparisons_compact_markdown(rows), "verdict": verdict, "brief": brief}
     return fill_blocks(analyze.fill_page(text, table_rows, missing="pending"), blocks)
 
 
@@ -1743,8 +1753,9 @@ def report(
         if env in references:
             info["source"] = "random policy (random_scores.json) / the paper's threshold"
     verdict = verdict_markdown(rows, results, summary)
+    brief = verdict_markdown(rows, results, summary, brief=True)
     # the pages' blocks, before any file is written (a malformed one stops the report); cells not yet run: pending
-    filled = {page: fill_page(page.read_text(), table_rows, rows, verdict) for page in pages or []}
+    filled = {page: fill_page(page.read_text(), table_rows, rows, verdict, brief) for page in pages or []}
     existing = [path for path in (throughput_records or []) if path.is_dir()]
     other_results = [r for r in load_results(existing) if r["env"] in DOMAINS] if existing else []
     out.mkdir(parents=True, exist_ok=True)
@@ -1907,8 +1918,8 @@ def main(argv: list[str] | None = None) -> int:
         default=[ROOT / "README.md"],
         metavar="PAGE",
         help='markdown pages whose tables marked <!-- analyze: COLUMN envs=ENV,... [digits=N] METHOD="LABEL" ... --> '
-        "... <!-- /analyze --> (and <!-- table1: comparisons|verdict --> ... <!-- /table1 -->: the shares of seed pairs won, "
-        "the verdict) "
+        "... <!-- /analyze --> (and <!-- table1: comparisons|verdict|brief --> ... <!-- /table1 -->: the shares of seed "
+        "pairs won, the verdict, its lead and In short) "
         "to fill in place from the grid's runs, 'pending' where a cell has none yet (default: the README's; none with "
         "a bare --page)",
     )

@@ -69,6 +69,10 @@ an old table
 <!-- table1: verdict -->
 an old verdict
 <!-- /table1 -->
+
+<!-- table1: brief -->
+an old brief
+<!-- /table1 -->
 """
 
 
@@ -159,15 +163,17 @@ def test_report(report: Path) -> None:
     # The verdict, in the report and in the README: on the curve mean (QProp 1755, 1875; TRPO 1000, 1999; PPO 450)
     # QProp is in no clear order with TRPO (0.50) and ahead of PPO on Hopper, the one domain with runs of both; with
     # 2 seeds against 1 chance alone makes that clear with probability 2 / C(3, 2) = 0.67, so it is not beyond chance.
-    assert "an old verdict" not in readme and "## Where QProp wins and where it loses" in text
+    assert "an old verdict" not in readme and "an old brief" not in readme and "## Where QProp wins and where" in text
     verdict = text.split("## Where QProp wins and where it loses")[1].split("## Plan and progress")[0].strip()
     assert f"<!-- table1: verdict -->\n{verdict}\n<!-- /table1 -->" in readme
+    brief = verdict.split("\n\n- **")[0]  # the brief block: the verdict's lead and In short, none of its details
+    assert f"<!-- table1: brief -->\n{brief}\n<!-- /table1 -->" in readme and brief.endswith(".") and "**" not in brief
     assert verdict.startswith("From 7 of the grid's 69 runs (62 pending")
     assert "nobody tuned (their YAML comments): TRPO on Reacher, Humanoid; PPO on Ant" in verdict  # the real YAMLs
     assert (
-        "In short: QProp and TRPO are not told apart beyond chance (0 of 1 domain clear; chance alone, were the two "
-        "alike, makes it clear with probability 0.33); QProp and PPO are not told apart beyond chance (ahead on Hopper; "
-        "1 of 1 domain clear;" in verdict
+        "In short:\n\n- QProp and TRPO are not told apart beyond chance (0 of 1 domain clear; chance alone, were the "
+        "two alike, makes it clear with probability 0.33).\n- QProp and PPO are not told apart beyond chance (QProp "
+        "ahead on Hopper; 1 of 1 domain clear;" in verdict
     )
     assert "- **QProp against TRPO**: ahead on none; behind on none; no clear order on Hopper (0.50); pending on " in verdict
     assert "- **QProp against PPO**: ahead on Hopper (2 x 1 seeds); behind on none; pending on Reacher," in verdict
@@ -221,15 +227,17 @@ def test_committed_pages_are_generated() -> None:
     """
     The README's Table 1 blocks and summary.csv are what the committed records give (none typed by hand, none stale):
     refilled from docs/benchmarks/table1/runs, with the committed aggregate.json for the verdict's pooled figures
-    (its bootstrap is the report's), they come out unchanged; the report's verdict is the README's.
+    (its bootstrap is the report's), they come out unchanged; the README's brief verdict begins the report's.
     """
     out = table1.DOCS / "table1"
     results, _, table_rows, rows = table1.load_grid([out / "runs"])
-    verdict = table1.verdict_markdown(rows, results, json.loads((out / "aggregate.json").read_text()))
+    summary = json.loads((out / "aggregate.json").read_text())
+    verdict = table1.verdict_markdown(rows, results, summary)
+    brief = table1.verdict_markdown(rows, results, summary, brief=True)
     readme = (table1.ROOT / "README.md").read_text()
     stale = "the README's Table 1 blocks are not the records': regenerate them with `python -m benchmarks.table1`"
-    assert table1.fill_page(readme, table_rows, rows, verdict) == readme, stale
-    assert f"<!-- table1: verdict -->\n{verdict}\n<!-- /table1 -->" in readme
+    assert table1.fill_page(readme, table_rows, rows, verdict, brief) == readme, stale
+    assert f"<!-- table1: brief -->\n{brief}\n<!-- /table1 -->" in readme and verdict.startswith(brief + "\n\n- **")
     assert f"## Where QProp wins and where it loses\n\n{verdict}\n\n" in (table1.DOCS / "table1.md").read_text()
     with (out / "summary.csv").open() as file:
         committed = list(csv.DictReader(file))
@@ -365,8 +373,8 @@ def test_verdict_of_a_complete_grid() -> None:
     verdict = table1.verdict_markdown(rows, [], {})
     assert verdict.startswith("From all 69 runs of the grid (3 seeds per cell, 1,000,000 steps each).")
     assert (
-        "In short: QProp is ahead of TRPO on Reacher, Swimmer, Hopper, HalfCheetah, Walker2d, Ant, Humanoid (7 of 7 "
-        "domains clear; chance alone, were the two alike, makes as many clear with probability 1e-07);" in verdict
+        "In short:\n\n- QProp is ahead of TRPO on Reacher, Swimmer, Hopper, HalfCheetah, Walker2d, Ant, Humanoid (7 of "
+        "7 domains clear; chance alone, were the two alike, makes as many clear with probability 1e-07).\n" in verdict
     )
     assert "- **QProp against PPO**: ahead on Reacher (3 x 3 seeds)," in verdict and "Pooled" not in verdict
 
