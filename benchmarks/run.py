@@ -72,6 +72,13 @@ ABLATION_VARIANTS = {
     "original-scaling": ["eta_mode:'conservative'", "analytic_scaling:'original'"],
 }
 
+#: The prefix of a run's item that is a keyword argument of the environment, not a hyperparameter:
+#: ``env.KEY:VALUE`` goes to rl-zoo3's ``--env-kwargs KEY:VALUE``, which makes the training and the evaluation envs
+#: alike (rl-zoo3 2.9.2 gives an ``env_kwargs`` key of ``--hyperparams`` to the training envs only: its eval env is
+#: made without it).
+ENV_KWARG = "env."
+
+
 #: The per-iteration training diagnostics that go into every result.json (``train_log``), where the run logged them.
 TRAIN_LOG_KEYS = (
     "train/eta_optimal_mean",
@@ -123,16 +130,17 @@ def log(message: str) -> None:
 
 def parse_variant(text: str) -> tuple[str, list[str]]:
     """
-    :param text: ``name=key:value [key:value ...]`` (items separated by whitespace, so no spaces inside a value)
-    :return: the variant name and its rl-zoo3 ``--hyperparams`` items
+    :param text: ``name=key:value [key:value ...]`` (items separated by whitespace, so no spaces inside a value;
+        ``env.KEY:VALUE`` for a keyword argument of the environment, see :data:`ENV_KWARG`)
+    :return: the variant name and its items
     """
     name, sep, items = text.partition("=")
     if not sep or not name or "_" in name or "/" in name:
         raise ValueError(f"variant {text!r}: expected NAME=key:value [key:value ...] (NAME without '_' or '/')")
     hyperparams = items.split()
     for item in hyperparams:
-        if ":" not in item:
-            raise ValueError(f"variant {text!r}: item {item!r} is not key:value")
+        if ":" not in item or (item.startswith(ENV_KWARG) and item.index(":") == len(ENV_KWARG)):
+            raise ValueError(f"variant {text!r}: item {item!r} is not key:value (or env.KEY:VALUE)")
     return name, hyperparams
 
 
@@ -267,9 +275,22 @@ def zoo_command(run: RunSpec, run_dir: Path, args: argparse.Namespace) -> list[s
         "--device",
         args.device,
     ]
-    if run.hyperparams:
-        command += ["--hyperparams", *run.hyperparams]
+    hyperparams, env_kwargs = split_env_kwargs(run.hyperparams)
+    if hyperparams:
+        command += ["--hyperparams", *hyperparams]
+    if env_kwargs:
+        command += ["--env-kwargs", *env_kwargs]
     return command
+
+
+def split_env_kwargs(items: Sequence[str]) -> tuple[list[str], list[str]]:
+    """
+    :param items: a run's ``key:value`` items, ``env.KEY:VALUE`` among them for the env's keyword arguments
+    :return: the rl-zoo3 ``--hyperparams`` items and the ``--env-kwargs`` items (``KEY:VALUE``), each in order
+    """
+    hyperparams = [item for item in items if not item.startswith(ENV_KWARG)]
+    env_kwargs = [item[len(ENV_KWARG) :] for item in items if item.startswith(ENV_KWARG)]
+    return hyperparams, env_kwargs
 
 
 def git_info() -> dict[str, Any]:
@@ -571,7 +592,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="NAME=HYPERPARAMS",
         help="QProp variants, each 'NAME=key:value [key:value ...]' with rl-zoo3 --hyperparams items (evaluated as "
-        "Python, so strings need inner quotes, e.g. \"none=eta_mode:'none'\"); each replaces the plain run of the "
+        "Python, so strings need inner quotes, e.g. \"none=eta_mode:'none'\"; env.KEY:VALUE items are keyword "
+        "arguments of the training and evaluation envs, rl-zoo3's --env-kwargs); each replaces the plain run of the "
         "--variant-algos",
     )
     parser.add_argument(

@@ -255,6 +255,22 @@ def test_qprop_ppo_run_names(capsys: pytest.CaptureFixture[str]) -> None:
     assert line.startswith("qprop-ppo_Hopper-v5_s0: ") and " --algo qprop-ppo --env Hopper-v5 " in line
 
 
+def test_env_kwargs_items(capsys: pytest.CaptureFixture[str]) -> None:
+    """A variant's ``env.KEY:VALUE`` items go to rl-zoo3's --env-kwargs (training and eval envs), the rest to
+    --hyperparams; an item without a key is refused."""
+    variant = "v4obs=env.include_cfrc_ext_in_observation:False n_steps:512 env.contact_cost_weight:0.0"
+    args = ["--algos", "trpo", "--variant-algos", "trpo", "--variants", variant, "--envs", "Ant-v5", "--seeds", "0"]
+    assert run.main([*args, "--dry-run"]) == 0
+    (line,) = capsys.readouterr().out.splitlines()
+    assert line.startswith("trpo-v4obs_Ant-v5_s0: ")
+    command = shlex.split(line.split(": ", 1)[1])
+    assert command[command.index("--hyperparams") + 1 :][:1] == ["n_steps:512"]
+    assert command[command.index("--env-kwargs") + 1 :] == ["include_cfrc_ext_in_observation:False", "contact_cost_weight:0.0"]
+    assert run.split_env_kwargs(["a:1", "env.b:2"]) == (["a:1"], ["b:2"])
+    with pytest.raises(ValueError, match="is not key:value"):
+        run.parse_variant("bad=env.:1")
+
+
 def test_record_counts_as_done(tmp_path: Path) -> None:
     """--record copies each result (with its CPU time); a fresh results folder with the same record reruns nothing."""
     record = tmp_path / "record"
