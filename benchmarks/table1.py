@@ -587,6 +587,9 @@ class LineOrder:
     higher: str
     #: whether the order is the paper's order of TR-c-Q-Prop and TRPO on the domain
     as_paper: bool
+    #: the finished seeds of the line and of TRPO on the domain
+    seeds: int
+    trpo_seeds: int
 
 
 def line_order(groups: dict[tuple[str, str], list[dict[str, Any]]], env: str, method: str) -> LineOrder | None:
@@ -599,7 +602,7 @@ def line_order(groups: dict[tuple[str, str], list[dict[str, Any]]], env: str, me
     higher = order_cell(line_max, trpo_max, (LABELS[method], "TRPO"))
     paper = paper_max_order(env)
     as_paper = [higher == LABELS[method], higher == "tie"] == [paper == "TR-c-Q-Prop", paper == "tie"]
-    return LineOrder(line_max, trpo_max, higher, as_paper)
+    return LineOrder(line_max, trpo_max, higher, as_paper, len(ours), len(theirs))
 
 
 def paper_order_agreements(groups: dict[tuple[str, str], list[dict[str, Any]]]) -> dict[str, list[tuple[str, bool]]]:
@@ -779,9 +782,15 @@ def clear_order(
     return ClearOrder(ahead, behind, unclear, pending, chances)
 
 
-def seeded(domains: list[tuple[str, int, int]]) -> str:
-    """:return: the domains with their seed counts, ``Ant (2 x 3 seeds)``, "none" for none"""
-    return ", ".join(f"{short(env)} ({n} x {m} seeds)" for env, n, m in domains) or "none"
+def seeded(domains: list[tuple[str, int, int]], brief: bool = False) -> str:
+    """
+    :param brief: the seed counts only where a side has fewer than :data:`SEEDS`
+    :return: the domains with their seed counts, ``Ant (2 x 3 seeds)``, "none" for none
+    """
+    return (
+        ", ".join(short(env) + ("" if brief and min(n, m) >= len(SEEDS) else f" ({n} x {m} seeds)") for env, n, m in domains)
+        or "none"
+    )
 
 
 def probability_text(p: float) -> str:
@@ -801,8 +810,8 @@ def chance_text(order: ClearOrder, brief: bool = False) -> str:
         )
     average = "" if brief else f" ({order.expected:.1f} on average)"
     return (
-        f"{order.clear} of {order.compared} domains clear; chance alone, were the two alike, makes as many clear with "
-        f"probability {probability_text(order.chance)}{average}"
+        f"{order.clear} of {order.compared} domains clear; chance alone, were the two alike, makes at least as many "
+        f"clear with probability {probability_text(order.chance)}{average}"
     )
 
 
@@ -904,30 +913,38 @@ def in_short(orders: dict[tuple[str, str], ClearOrder], cv: ControlVariate | Non
     """:return: the verdict's first lines, a list: per comparison whether it is clear beyond chance, the control
     variate, the headline domain"""
     parts = []
+    noted: set[str] = set()  # the lines named so far, the first time with their note (PROSE_NOTES)
     for (method, baseline), order in orders.items():
         if not order.compared:
             continue
-        first, second = PROSE[method], PROSE[baseline]
-        sides = [
-            f"{side} on {names_or_none([env for env, _, _ in domains])}"
-            for side, domains in ((f"ahead of {second}", order.ahead), ("behind", order.behind))
+        first, second = PROSE[method] + PROSE_NOTES.get(method, "") * (method not in noted), PROSE[baseline]
+        noted.add(method)
+        found = [
+            (side, seeded(domains, brief=True))
+            for side, domains in (("ahead", order.ahead), ("behind", order.behind))
             if domains
         ]
-        if order.apart:
-            parts.append(f"{first} is {' and '.join(sides)} ({chance_text(order, brief=True)})")
-        else:
-            found = [side.replace(f" of {second}", "", 1) for side in sides]
-            if found:  # the first names whose side it is: "QProp ahead on Ant; behind on Humanoid"
-                found[0] = f"{first} {found[0]}"
-            where = "; ".join([*found, chance_text(order, brief=True)])
-            parts.append(f"{first} and {second} are not told apart beyond chance ({where})")
+        sides = [f"{side} on {envs}" for side, envs in found]
+        if order.apart:  # "QProp is ahead of PPO on Hopper and behind on HalfCheetah", "... is behind TRPO on ..."
+            side, envs = found[0]
+            sides[0] = f"{side}{' of' * (side == 'ahead')} {second} on {envs}"
+            parts.append(f"{first} is {' and '.join(sides)}: {chance_text(order, brief=True)}")
+        else:  # the first side names whose it is: "QProp ahead on Ant; behind on ..."
+            if sides:
+                sides[0] = f"{PROSE[method]} {sides[0]}"
+            where = "; ".join([*sides, chance_text(order, brief=True)])
+            parts.append(f"{first} and {second} are not told apart beyond chance: {where}")
     if cv is not None and cv.inert:
-        parts.append(f"QProp's control variate removed under {INERT_WITHIN:.0%} of the advantage's variance on every domain")
+        parts.append(
+            f"QProp's control variate changed the advantage's variance by under {INERT_WITHIN:.0%} on every domain "
+            f"({value_range(cv.ratio, 3)} of it)"
+        )
     if headline is not None:
         ratio = headline.line_max / headline.trpo_max
         parts.append(
-            f"on {short(HEADLINE_ENV)}, the paper's headline, QProp's max return is {ratio:.2f} times TRPO's where the "
-            f"paper's was {at_least(paper_headline()[2])} times or more"
+            f"on {short(HEADLINE_ENV)}, the paper's headline, QProp's max return at {STEPS:,} steps is {ratio:.2f} times "
+            f"TRPO's ({headline.seeds} x {headline.trpo_seeds} seeds), where the paper's, at of order 1e7 steps, was "
+            f"{at_least(paper_headline()[2])} times or more"
         )
     return ("In short:\n\n" + "\n".join(f"- {part[0].upper()}{part[1:]}." for part in parts)) if parts else ""
 

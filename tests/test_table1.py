@@ -171,9 +171,9 @@ def test_report(report: Path) -> None:
     assert verdict.startswith("From 7 of the grid's 69 runs (62 pending")
     assert "nobody tuned (their YAML comments): TRPO on Reacher, Humanoid; PPO on Ant" in verdict  # the real YAMLs
     assert (
-        "In short:\n\n- QProp and TRPO are not told apart beyond chance (0 of 1 domain clear; chance alone, were the "
-        "two alike, makes it clear with probability 0.33).\n- QProp and PPO are not told apart beyond chance (QProp "
-        "ahead on Hopper; 1 of 1 domain clear;" in verdict
+        "In short:\n\n- QProp and TRPO are not told apart beyond chance: 0 of 1 domain clear; chance alone, were the "
+        "two alike, makes it clear with probability 0.33.\n- QProp and PPO are not told apart beyond chance: QProp "
+        "ahead on Hopper (2 x 1 seeds); 1 of 1 domain clear;" in verdict
     )
     assert "- **QProp against TRPO**: ahead on none; behind on none; no clear order on Hopper (0.50); pending on " in verdict
     assert "- **QProp against PPO**: ahead on Hopper (2 x 1 seeds); behind on none; pending on Reacher," in verdict
@@ -362,6 +362,33 @@ def test_control_variate_summary() -> None:
     assert table1.control_variate_of([make_record("trpo", "Hopper-v5", 0)]) is None
 
 
+def test_in_short() -> None:
+    """The verdict's first lines: each comparison names whose side is whose, a line's note at its first mention, the
+    seed counts only where a cell lacks seeds; the control variate's range; the headline with both budgets."""
+    full, chance = table1.SEEDS, [2 / 20] * 2  # 3 x 3 seeds: clear by chance with probability 2 / C(6, 3)
+    behind = table1.ClearOrder([], [("HalfCheetah-v5", 3, 3), ("Humanoid-v5", 3, 3)], [], [], [0.1, 0.1])
+    mixed = table1.ClearOrder([("Ant-v5", 3, 3)], [("Humanoid-v5", 1, 2)], [("Hopper-v5", 0.5)], [], [*chance, 2 / 3])
+    none = table1.ClearOrder([], [], [], ["Ant-v5"], [])  # nothing compared yet: not named
+    orders = {("qprop-paper-code", "trpo"): behind, ("qprop-paper-code", "qprop"): mixed, ("qprop", "ppo"): none}
+    cv = table1.ControlVariate({"Hopper-v5": 0.999, "Swimmer-v5": 1.006}, {"Hopper-v5": 0.01}, {})
+    headline = table1.LineOrder(1020.0, 1000.0, "QProp", True, 3, 2)
+    text = table1.in_short(orders, cv, headline)
+    assert len(full) == 3 and behind.apart and not mixed.apart
+    assert text == (
+        "In short:\n\n"
+        "- QProp with the paper's code behaviour (biased: the original code's scaling and critic order, conservative "
+        "eta) is behind TRPO on HalfCheetah, Humanoid: 2 of 2 domains clear; chance alone, were the two alike, makes at "
+        "least as many clear with probability 0.01.\n"
+        "- QProp with the paper's code behaviour and QProp are not told apart beyond chance: QProp with the paper's code "
+        "behaviour ahead on Ant; behind on Humanoid (1 x 2 seeds); 2 of 3 domains clear; chance alone, were the two "
+        "alike, makes at least as many clear with probability 0.13.\n"  # 0.1 * 0.1 + 2 * 0.1 * 0.9 * 2 / 3 (0.133)
+        "- QProp's control variate changed the advantage's variance by under 1% on every domain (0.999 to 1.006 of it).\n"
+        "- On Humanoid, the paper's headline, QProp's max return at 1,000,000 steps is 1.02 times TRPO's (3 x 2 seeds), "
+        "where the paper's, at of order 1e7 steps, was 3.8 times or more."
+    )
+    assert table1.in_short({("qprop", "ppo"): none}, None, None) == ""
+
+
 def test_verdict_of_a_complete_grid() -> None:
     """With every run of the grid finished, the verdict says so; two lines apart beyond chance are named so."""
     rows = []
@@ -373,8 +400,8 @@ def test_verdict_of_a_complete_grid() -> None:
     verdict = table1.verdict_markdown(rows, [], {})
     assert verdict.startswith("From all 69 runs of the grid (3 seeds per cell, 1,000,000 steps each).")
     assert (
-        "In short:\n\n- QProp is ahead of TRPO on Reacher, Swimmer, Hopper, HalfCheetah, Walker2d, Ant, Humanoid (7 of "
-        "7 domains clear; chance alone, were the two alike, makes as many clear with probability 1e-07).\n" in verdict
+        "In short:\n\n- QProp is ahead of TRPO on Reacher, Swimmer, Hopper, HalfCheetah, Walker2d, Ant, Humanoid: 7 of "
+        "7 domains clear; chance alone, were the two alike, makes at least as many clear with probability 1e-07.\n" in verdict
     )
     assert "- **QProp against PPO**: ahead on Reacher (3 x 3 seeds)," in verdict and "Pooled" not in verdict
 
