@@ -403,6 +403,26 @@ def test_train_fallback(tmp_path):
     assert "use_sde" not in config and (run / "vecnormalize.pkl").is_file()
 
 
+def test_eval_env_takes_the_entrys_env_kwargs(tmp_path):
+    """An entry's ``env_kwargs`` reach the evaluation env too (rl-zoo3 2.9.2 gives them to the training env alone).
+
+    Here the kwarg changes the observation (Hopper-v5 with its x position: 12 entries, not 11), so an evaluation on the
+    env's defaults fails at the first evaluation.
+    """
+    conf = tmp_path / "hopper.yml"
+    conf.write_text(
+        "Hopper-v5:\n  policy: 'MlpPolicy'\n  n_timesteps: 256\n  n_steps: 64\n  learning_starts: 64\n"
+        "  env_kwargs:\n    exclude_current_positions_from_observation: False\n"
+    )
+    args = ["--env", "Hopper-v5", "--eval-freq", "128", "--eval-episodes", "1", "--num-threads", "1", "--seed", "0"]
+    zoo("train", "--algo", "qprop", *args, "-conf", conf, "-f", tmp_path, cwd=tmp_path)
+    run = tmp_path / "qprop" / "Hopper-v5_1"
+    evaluations = np.load(run / "evaluations.npz")
+    assert list(evaluations["timesteps"]) == [128, 256]
+    model = QProp.load(run / "best_model.zip", device="cpu")
+    assert model.observation_space.shape == (12,)
+
+
 def test_train_qprop_ppo(tmp_path):
     """``train --algo qprop-ppo`` on Pendulum-v1: PPO's entry (gSDE left out), PPO's update, -params on top; saved."""
     args = ["--env", ENV, "-n", "600", "--eval-freq", "-1", "--num-threads", "1", "--seed", "0", "-f", tmp_path]

@@ -7,18 +7,21 @@ and ``qprop-ppo`` (``policy_update="ppo"``, compared with PPO), with their hyper
 ``train`` reads this package's YAML for the algorithm when it ships one for the environment (``qprop.yml``,
 ``qprop-ppo.yml``, and ``ppo.yml`` / ``trpo.yml`` with the MuJoCo v5 ids), see :func:`default_conf_file`. QProp on an
 environment that its file lacks but its base algorithm (TRPO for ``qprop``, PPO for ``qprop-ppo``) has an entry for
-starts from the base algorithm's settings (:mod:`sb3_qprop.zoo.fallback`).
+starts from the base algorithm's settings (:mod:`sb3_qprop.zoo.fallback`). ``train`` also evaluates on an env made
+with the entry's ``env_kwargs`` (:func:`patch_eval_env_kwargs`, a fix of rl-zoo3 2.9.2's).
 
 To use QProp from another script built on rl-zoo3, call :func:`register` before it.
 """
 
 import argparse
+import functools
 import importlib
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 from rl_zoo3.utils import ALGOS
 
@@ -55,6 +58,30 @@ def register() -> None:
     for algo in FALLBACKS:
         ALGOS[algo] = QProp
         HYPERPARAMS_SAMPLER[algo], HYPERPARAMS_CONVERTER[algo] = OPTUNA_FUNCTIONS[algo]
+
+
+def patch_eval_env_kwargs() -> None:
+    """
+    Make rl-zoo3's evaluation env take the ``env_kwargs`` of a hyperparameter entry, as its training env does, unless
+    ``--eval-env-kwargs`` is given: what rl-zoo3 intends ("if no custom eval env args were passed, use the same as env
+    kwargs", ``ExperimentManager.read_hyperparameters``), but rl-zoo3 2.9.2 does it only for ``--env-kwargs``. An
+    entry's ``env_kwargs`` reach the training env alone there, so the evaluations (``EvalCallback``, ``best_model``,
+    the optuna trials) ran on the env's defaults: a different task, or, where a kwarg changes the observation space, a
+    crash at the first evaluation. Idempotent; changes nothing where the kwargs come from the command line.
+    """
+    original = ExperimentManager._preprocess_hyperparams
+    if getattr(original, "_eval_env_kwargs_patched", False):
+        return
+
+    @functools.wraps(original)
+    def preprocess_hyperparams(self: ExperimentManager, hyperparams: dict[str, Any]) -> Any:
+        result = original(self, hyperparams)  # sets self.env_kwargs from the entry's env_kwargs, if it has them
+        if getattr(self, "_eval_env_kwargs_args", None) is None:  # no --eval-env-kwargs
+            self.eval_env_kwargs = self.env_kwargs
+        return result
+
+    preprocess_hyperparams._eval_env_kwargs_patched = True  # type: ignore[attr-defined]
+    ExperimentManager._preprocess_hyperparams = preprocess_hyperparams  # type: ignore[method-assign]
 
 
 def default_conf_file(algo: str, env_id: str) -> Path | str | None:
@@ -111,6 +138,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise SystemExit(f"Unknown script {script!r}\n{usage}")
     register()
     if script == "train":
+        patch_eval_env_kwargs()
         args = add_default_conf_file(args)
     module_name, function_name = SCRIPTS[script].split(":")
     function = getattr(importlib.import_module(module_name), function_name)
