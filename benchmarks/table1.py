@@ -178,7 +178,8 @@ ZOO_TASK_NOTES = {
     "Gymnasium's MuJoCo envs now call mj_rnePostConstraint to compute them): on a MuJoCo 2.x install, which a run of "
     "late 2021 most likely had (the file names no version), v3's contact cost was zero and its 84 contact entries of "
     "the observation zeros. v5 computes them: its reward charges the contact cost and its observation holds 78 "
-    "contact forces (Gymnasium's version history of Ant). How much of the gap this explains was not measured here",
+    "contact forces (Gymnasium's version history of Ant). TRPO on Ant-v5 without them, in observation and reward: "
+    "docs/benchmarks/ant_ablation.md",
 }
 #: The window of env steps over which :func:`episode_length_range` averages a run's training episodes.
 LENGTH_WINDOW = 100_000
@@ -894,8 +895,9 @@ def control_variate_summary(cv: ControlVariate, method: str = "qprop") -> str:
         return text + (
             f": within {INERT_WITHIN:.0%} of 1 on every domain with runs ({len(cv.ratio)} of {len(LAUNCH_ENVS)}). So "
             "Q-Prop's variance reduction, what its critic is for, did not happen at this budget. The critic's analytic "
-            "term (eta times its action gradient) is still in each update; what it changed at 1M is not measured here "
-            "(at 300k steps the YAML's eta and eta = 0 were within the seeds' spread: docs/benchmarks/optimal_eta.md)."
+            "term (eta times its action gradient) is still in each update; what it changed at 1M was measured on Ant alone, "
+            "against QProp with eta = 0 (docs/benchmarks/ant_ablation.md; at 300k steps the YAML's eta and eta = 0 were "
+            "within the seeds' spread: docs/benchmarks/optimal_eta.md)."
         )
     lowest, highest = min(cv.ratio, key=cv.ratio.__getitem__), max(cv.ratio, key=cv.ratio.__getitem__)
     text += f"; it removed the most on {short(lowest)} ({1 - cv.ratio[lowest]:.1%} of it)"
