@@ -73,9 +73,9 @@ ABLATION_VARIANTS = {
 }
 
 #: The prefix of a run's item that is a keyword argument of the environment, not a hyperparameter:
-#: ``env.KEY:VALUE`` goes to rl-zoo3's ``--env-kwargs KEY:VALUE``, which makes the training and the evaluation envs
-#: alike (rl-zoo3 2.9.2 gives an ``env_kwargs`` key of ``--hyperparams`` to the training envs only: its eval env is
-#: made without it).
+#: ``env.KEY:VALUE`` goes to rl-zoo3's ``--env-kwargs KEY:VALUE``, its own option for the keyword arguments of the
+#: training and the evaluation envs alike (an ``env_kwargs`` key of ``--hyperparams`` reaches rl-zoo3 2.9.2's
+#: evaluation env only through :func:`sb3_qprop.zoo.patch_eval_env_kwargs`).
 ENV_KWARG = "env."
 
 

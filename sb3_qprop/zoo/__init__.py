@@ -19,9 +19,8 @@ import importlib
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
 from rl_zoo3.utils import ALGOS
 
@@ -34,6 +33,9 @@ from sb3_qprop.zoo.hyperparams_opt import (
     sample_qprop_params,
     sample_qprop_ppo_params,
 )
+
+if TYPE_CHECKING:
+    from rl_zoo3.exp_manager import ExperimentManager
 
 #: rl-zoo3 scripts runnable through ``python -m sb3_qprop.zoo`` (the same as the ``rl_zoo3`` command), as module:function
 SCRIPTS = {
@@ -69,12 +71,14 @@ def patch_eval_env_kwargs() -> None:
     the optuna trials) ran on the env's defaults: a different task, or, where a kwarg changes the observation space, a
     crash at the first evaluation. Idempotent; changes nothing where the kwargs come from the command line.
     """
+    from rl_zoo3.exp_manager import ExperimentManager  # here, not at import: only train needs it (about 0.3 s)
+
     original = ExperimentManager._preprocess_hyperparams
     if getattr(original, "_eval_env_kwargs_patched", False):
         return
 
     @functools.wraps(original)
-    def preprocess_hyperparams(self: ExperimentManager, hyperparams: dict[str, Any]) -> Any:
+    def preprocess_hyperparams(self: "ExperimentManager", hyperparams: dict[str, Any]) -> Any:
         result = original(self, hyperparams)  # sets self.env_kwargs from the entry's env_kwargs, if it has them
         if getattr(self, "_eval_env_kwargs_args", None) is None:  # no --eval-env-kwargs
             self.eval_env_kwargs = self.env_kwargs
